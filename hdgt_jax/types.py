@@ -1,0 +1,519 @@
+"""The data concepts of hdgt-jax: the Scene IR, the padded scene graph, the batch, predictions.
+
+Two worlds meet here:
+
+* ``Scene`` (with ``Agents``, ``Lane``, ``Sign``) is the dataset-independent description of
+  one driving scene that every loader produces. Plain numpy, float64, variable sizes, global
+  coordinates. Units: metres, seconds, radians (counter-clockwise from the +x axis), m/s.
+* ``SceneGraph`` is one scene after graph building and padding (``hdgt_jax.data.graph``):
+  fixed sizes from the graph config, every node in its own reference frame. ``Batch`` is a
+  stack of ``SceneGraph``s with a leading batch axis; it is the only input of the model.
+
+Shape letters used in docstrings:
+  B batch, A ``max_agents``, L ``max_lanes``, S ``max_signs``, H history steps
+  (``current_step + 1``), F future steps, P points per lane, Q points per sign,
+  K_e in-edge slots per destination for edge type ``e``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from collections.abc import Mapping
+
+import chex
+import flax.struct
+import jax.numpy as jnp
+import numpy as np
+
+
+class AgentType(enum.IntEnum):
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    CYCLIST = 2
+    OTHER = 3
+
+
+class LaneType(enum.IntEnum):
+    UNDEFINED = 0
+    FREEWAY = 1
+    SURFACE_STREET = 2
+    BIKE_LANE = 3
+
+
+class SignType(enum.IntEnum):
+    """Non-drivable map elements (the paper's "traffic signs")."""
+
+    CROSSWALK = 0  # polygon
+    STOP_SIGN = 1  # polygon: a small square around the sign position, made by the loader
+    SPEED_BUMP = 2  # polygon
+    ROAD_EDGE = 3  # polyline: curb / end of road
+    ROAD_EDGE_MEDIAN = 4  # polyline
+    LINE_BROKEN_WHITE = 5  # polyline, lane change allowed
+    LINE_SOLID_WHITE = 6
+    LINE_DOUBLE_WHITE = 7
+    LINE_BROKEN_YELLOW = 8
+    LINE_SOLID_YELLOW = 9
+    LINE_DOUBLE_YELLOW = 10
+    LINE_OTHER = 11  # virtual / unknown painted lines
+    DRIVEWAY = 12  # polygon
+
+    @property
+    def is_polygon(self) -> bool:
+        return self in _POLYGON_SIGNS
+
+
+_POLYGON_SIGNS = frozenset(
+    {SignType.CROSSWALK, SignType.STOP_SIGN, SignType.SPEED_BUMP, SignType.DRIVEWAY}
+)
+
+
+class LightState(enum.IntEnum):
+    """Traffic-light state of a lane at one step (Waymo's TrafficSignalLaneState.State)."""
+
+    UNKNOWN = 0  # also: no traffic light controls this lane
+    ARROW_STOP = 1
+    ARROW_CAUTION = 2
+    ARROW_GO = 3
+    STOP = 4
+    CAUTION = 5
+    GO = 6
+    FLASHING_STOP = 7
+    FLASHING_CAUTION = 8
+
+
+class EdgeType(str, enum.Enum):
+    """Directed in-edge relations ``u -> v``, named ``{src}2{dst}`` (the same string everywhere).
+
+    For the lane-lane relations the name says what the source is *to the destination*:
+    ``lane_next`` edges come from a successor of v, ``lane_prev`` from a predecessor,
+    ``lane_left`` / ``lane_right`` from v's left / right neighbour.
+    ``agent2agent`` includes a self-loop (each agent is its own nearest neighbour).
+    """
+
+    AGENT2AGENT = "agent2agent"
+    LANE2AGENT = "lane2agent"
+    SIGN2AGENT = "sign2agent"
+    AGENT2LANE = "agent2lane"
+    AGENT2SIGN = "agent2sign"
+    LANE_NEXT = "lane_next"
+    LANE_PREV = "lane_prev"
+    LANE_LEFT = "lane_left"
+    LANE_RIGHT = "lane_right"
+
+    @property
+    def src(self) -> str:
+        return _EDGE_ENDPOINTS[self][0]
+
+    @property
+    def dst(self) -> str:
+        return _EDGE_ENDPOINTS[self][1]
+
+
+_EDGE_ENDPOINTS = {
+    EdgeType.AGENT2AGENT: ("agent", "agent"),
+    EdgeType.LANE2AGENT: ("lane", "agent"),
+    EdgeType.SIGN2AGENT: ("sign", "agent"),
+    EdgeType.AGENT2LANE: ("agent", "lane"),
+    EdgeType.AGENT2SIGN: ("agent", "sign"),
+    EdgeType.LANE_NEXT: ("lane", "lane"),
+    EdgeType.LANE_PREV: ("lane", "lane"),
+    EdgeType.LANE_LEFT: ("lane", "lane"),
+    EdgeType.LANE_RIGHT: ("lane", "lane"),
+}
+
+EDGE_TYPES: tuple[str, ...] = tuple(e.value for e in EdgeType)
+NODE_TYPES: tuple[str, ...] = ("agent", "lane", "sign")
+
+# Per-step agent history feature channels (agent frame), see SceneGraph.agent_hist.
+AGENT_FEATURES: tuple[str, ...] = ("x", "y", "vx", "vy", "cos_h", "sin_h", "length", "width", "valid")
+
+
+# ----------------------------------------------------------------------------------------
+# Scene IR
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Agents:
+    """All tracked objects of a scene, one row per object, one column per step.
+
+    Attributes (N agents, T steps; global frame, float64):
+      ids: int64 [N]    dataset track ids, unique within the scene.
+      types: int32 [N]  ``AgentType`` values.
+      xy: [N, T, 2]     box-centre position, m.
+      vel: [N, T, 2]    velocity, m/s.
+      heading: [N, T]   yaw, rad (any range; wrapped where used).
+      length: [N, T]    box length, m (0 where unknown, e.g. pedestrians).
+      width: [N, T]     box width, m.
+      valid: bool [N, T] whether the state at that step was observed. Values at invalid
+                        steps are ignored (they may hold anything, including NaN).
+      is_target: bool [N] prediction targets (must be valid at the current step).
+    """
+
+    ids: np.ndarray
+    types: np.ndarray
+    xy: np.ndarray
+    vel: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    valid: np.ndarray
+    is_target: np.ndarray
+
+    @property
+    def num(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.xy.shape[1]) if self.xy.ndim == 3 else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Lane:
+    """A drivable lane centerline in the driving direction (global frame, metres).
+
+    Attributes:
+      id: map id, unique among the scene's lanes.
+      centerline: float64 [P, 2], P >= 2 points.
+      lane_type: ``LaneType`` value.
+      left, right: ids of same-direction neighbour lanes on the left / right.
+      prev, next: ids of predecessor / successor lanes.
+      light: int32 [H] ``LightState`` per observed step (steps 0..current_step).
+      stop_controlled: the lane is controlled by a stop sign.
+    """
+
+    id: int
+    centerline: np.ndarray
+    lane_type: int = int(LaneType.SURFACE_STREET)
+    left: tuple[int, ...] = ()
+    right: tuple[int, ...] = ()
+    prev: tuple[int, ...] = ()
+    next: tuple[int, ...] = ()
+    light: np.ndarray | None = None
+    stop_controlled: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Sign:
+    """A non-drivable map element: polyline or polygon (global frame, metres).
+
+    Attributes:
+      id: map id, unique among the scene's signs.
+      points: float64 [P, 2], P >= 2. Polygons are implicitly closed (do not repeat the
+        first point).
+      sign_type: ``SignType`` value; it decides whether ``points`` is a polygon.
+    """
+
+    id: int
+    points: np.ndarray
+    sign_type: int
+
+    @property
+    def is_polygon(self) -> bool:
+        return SignType(self.sign_type).is_polygon
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One driving scene, dataset independent.
+
+    Steps are ``dt`` seconds apart; steps ``0..current_step`` are observed (the history,
+    H = current_step + 1 steps) and ``current_step + 1 .. T - 1`` are the future (F steps).
+    """
+
+    scene_id: str
+    dt: float
+    current_step: int
+    agents: Agents
+    lanes: tuple[Lane, ...] = ()
+    signs: tuple[Sign, ...] = ()
+
+    @property
+    def num_history(self) -> int:
+        return self.current_step + 1
+
+    @property
+    def num_future(self) -> int:
+        return self.agents.num_steps - self.current_step - 1
+
+    def validate(self) -> Scene:
+        """Raises ValueError naming the scene id, the field and the bad value."""
+        _validate_scene(self)
+        return self
+
+
+def _fail(scene: Scene, field: str, message: str) -> None:
+    raise ValueError(f"scene {scene.scene_id!r}: field {field!r}: {message}")
+
+
+def _validate_scene(scene: Scene) -> None:
+    a = scene.agents
+    if not (np.isfinite(scene.dt) and scene.dt > 0):
+        _fail(scene, "dt", f"must be a positive number, got {scene.dt!r}")
+    if a.ids.ndim != 1 or a.num == 0:
+        _fail(scene, "agents.ids", f"a scene needs at least one agent, got shape {a.ids.shape}")
+    n = a.num
+    t = a.num_steps
+    expected = {
+        "agents.types": (n,),
+        "agents.xy": (n, t, 2),
+        "agents.vel": (n, t, 2),
+        "agents.heading": (n, t),
+        "agents.length": (n, t),
+        "agents.width": (n, t),
+        "agents.valid": (n, t),
+        "agents.is_target": (n,),
+    }
+    for name, shape in expected.items():
+        got = getattr(a, name.split(".")[1]).shape
+        if got != shape:
+            _fail(scene, name, f"shape {got} is inconsistent with {n} agents x {t} steps: "
+                  f"expected {shape}")
+    if not 0 <= scene.current_step < t:
+        _fail(scene, "current_step", f"{scene.current_step} is outside the {t} steps")
+    if len(np.unique(a.ids)) != n:
+        ids, counts = np.unique(a.ids, return_counts=True)
+        _fail(scene, "agents.ids", f"duplicate agent id {int(ids[counts > 1][0])}")
+    known = {int(v) for v in AgentType}
+    bad = [int(v) for v in a.types if int(v) not in known]
+    if bad:
+        _fail(scene, "agents.types", f"unknown agent type id {bad[0]}")
+    if not a.is_target.any():
+        _fail(scene, "agents.is_target", "no prediction target in the scene")
+    not_current = a.is_target & ~a.valid[:, scene.current_step]
+    if not_current.any():
+        _fail(scene, "agents.is_target", f"target agent id {int(a.ids[not_current][0])} is not "
+              f"valid at the current step {scene.current_step}")
+    for name in ("xy", "vel", "heading", "length", "width"):
+        values = getattr(a, name)
+        finite = np.isfinite(values) if values.ndim == 2 else np.isfinite(values).all(-1)
+        bad_mask = a.valid & ~finite
+        if bad_mask.any():
+            i, s = np.argwhere(bad_mask)[0]
+            _fail(scene, f"agents.{name}", f"non-finite value {values[i, s]!r} in a valid state "
+                  f"(agent id {int(a.ids[i])}, step {int(s)})")
+
+    _validate_lanes(scene)
+    _validate_signs(scene)
+
+
+def _validate_polyline(scene: Scene, field: str, points: np.ndarray) -> None:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 2:
+        _fail(scene, field, f"expected [P, 2] points, got shape {points.shape}")
+    if points.shape[0] < 2:
+        _fail(scene, field, f"a polyline needs at least 2 points, got {points.shape[0]}")
+    if not np.isfinite(points).all():
+        _fail(scene, field, f"non-finite coordinate {points[~np.isfinite(points)][0]!r}")
+
+
+def _validate_lanes(scene: Scene) -> None:
+    ids = [lane.id for lane in scene.lanes]
+    if len(set(ids)) != len(ids):
+        dup = next(i for i in ids if ids.count(i) > 1)
+        _fail(scene, "lanes.id", f"duplicate lane id {dup}")
+    id_set = set(ids)
+    lane_types = {int(v) for v in LaneType}
+    light_states = {int(v) for v in LightState}
+    for lane in scene.lanes:
+        _validate_polyline(scene, f"lanes[{lane.id}].centerline", lane.centerline)
+        if int(lane.lane_type) not in lane_types:
+            _fail(scene, f"lanes[{lane.id}].lane_type", f"unknown lane type id {lane.lane_type}")
+        for rel in ("left", "right", "prev", "next"):
+            for other in getattr(lane, rel):
+                if other not in id_set:
+                    _fail(scene, f"lanes[{lane.id}].{rel}", f"dangling lane id {other}")
+        if lane.light is not None:
+            light = np.asarray(lane.light)
+            if light.shape != (scene.num_history,):
+                _fail(scene, f"lanes[{lane.id}].light", f"shape {light.shape} does not match the "
+                      f"{scene.num_history} observed steps")
+            bad = [int(v) for v in light if int(v) not in light_states]
+            if bad:
+                _fail(scene, f"lanes[{lane.id}].light", f"unknown traffic-light state {bad[0]}")
+
+
+def _validate_signs(scene: Scene) -> None:
+    ids = [sign.id for sign in scene.signs]
+    if len(set(ids)) != len(ids):
+        dup = next(i for i in ids if ids.count(i) > 1)
+        _fail(scene, "signs.id", f"duplicate sign id {dup}")
+    sign_types = {int(v) for v in SignType}
+    for sign in scene.signs:
+        if int(sign.sign_type) not in sign_types:
+            _fail(scene, f"signs[{sign.id}].sign_type", f"unknown sign type id {sign.sign_type}")
+        _validate_polyline(scene, f"signs[{sign.id}].points", sign.points)
+
+
+# ----------------------------------------------------------------------------------------
+# Padded graph and batch (pytrees)
+# ----------------------------------------------------------------------------------------
+
+
+@flax.struct.dataclass
+class EdgeSet:
+    """The in-edges of one type, dst-major: slot ``[v, k]`` is the k-th in-edge of node v.
+
+    Slots are sorted nearest-first; padded slots have ``mask == False``, ``src == 0`` (a safe
+    in-range index) and ``pose == (0, 0, 1, 0)``.
+
+    Attributes (without / with the batch axis):
+      src: int32 [N_dst, K] / [B, N_dst, K]    index of the source node in its node array.
+      mask: bool [N_dst, K] / [B, N_dst, K]    True for real edges.
+      pose: float32 [N_dst, K, 4] / [B, ...]   DeltaPose(u -> v) = (dx, dy, cos dth, sin dth):
+                                               u's reference relative to v's, in v's frame.
+    """
+
+    src: chex.Array
+    mask: chex.Array
+    pose: chex.Array
+
+
+@flax.struct.dataclass
+class SceneGraph:
+    """One scene as a fixed-size heterogeneous graph; a ``Batch`` is the same with a leading
+    batch axis B on every array. Every node is expressed in its own reference frame.
+
+    Agents:
+      agent_hist: float32 [A, H, 9]   per-step features in the agent frame: x, y, vx, vy,
+                                      cos/sin(heading - th_ref), length, width, valid
+                                      (valid = 1 if observed, 0 if interpolated or held).
+      agent_type: int32 [A]           ``AgentType``; 0 for padding.
+      agent_mask: bool [A]            real agent.
+      agent_is_target: bool [A]       prediction target (implies agent_mask).
+      agent_future: float32 [A, F, 2] future positions in the agent frame (0 where invalid).
+      agent_future_mask: bool [A, F]  future label observed.
+      agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the last
+                                      observed state.
+      agent_id: int32 [A]             dataset track id; -1 for padding.
+    Lanes (centerline pieces after splitting):
+      lane_points: float32 [L, P, 2]  resampled centerline in the lane frame.
+      lane_type: int32 [L]            ``LaneType``.
+      lane_light: int32 [L, H]        ``LightState`` per observed step.
+      lane_stop: bool [L]             stop-sign controlled.
+      lane_mask: bool [L]
+      lane_ref: float32 [L, 3]        middle point, first->last direction.
+    Signs:
+      sign_points: float32 [S, Q, 2]  resampled polyline / polygon in the sign frame.
+      sign_type: int32 [S]            ``SignType``.
+      sign_mask: bool [S]
+      sign_ref: float32 [S, 3]        polyline: middle point, first->last direction;
+                                      polygon: centroid, longest-edge direction.
+    Edges:
+      edges: dict edge-type name -> ``EdgeSet`` (see ``EDGE_TYPES``).
+    Bookkeeping:
+      num_truncated: dict name -> int32 [] how many items padding cut: "agents", "lanes",
+                     "signs" (nodes farthest from the targets) and one entry per edge type
+                     (in-edges beyond the slot cap, farthest first).
+      scene_index: int32 []           position of the scene in its split (for scene ids).
+    """
+
+    agent_hist: chex.Array
+    agent_type: chex.Array
+    agent_mask: chex.Array
+    agent_is_target: chex.Array
+    agent_future: chex.Array
+    agent_future_mask: chex.Array
+    agent_ref: chex.Array
+    agent_id: chex.Array
+    lane_points: chex.Array
+    lane_type: chex.Array
+    lane_light: chex.Array
+    lane_stop: chex.Array
+    lane_mask: chex.Array
+    lane_ref: chex.Array
+    sign_points: chex.Array
+    sign_type: chex.Array
+    sign_mask: chex.Array
+    sign_ref: chex.Array
+    edges: Mapping[str, EdgeSet]
+    num_truncated: Mapping[str, chex.Array]
+    scene_index: chex.Array
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(self.agent_mask.shape[:-1])
+
+    def node_mask(self, node_type: str) -> chex.Array:
+        return getattr(self, f"{node_type}_mask")
+
+    def validate(self) -> SceneGraph:
+        """Chex assertions on every shape and dtype; works with or without a batch axis."""
+        b = self.batch_shape
+        a = self.agent_mask.shape[-1]
+        h = self.agent_hist.shape[-2]
+        f = self.agent_future.shape[-2]
+        n_lane = self.lane_mask.shape[-1]
+        n_sign = self.sign_mask.shape[-1]
+        p = self.lane_points.shape[-2]
+        q = self.sign_points.shape[-2]
+        chex.assert_shape(self.agent_hist, (*b, a, h, len(AGENT_FEATURES)))
+        chex.assert_shape([self.agent_type, self.agent_mask, self.agent_is_target,
+                           self.agent_id], (*b, a))
+        chex.assert_shape(self.agent_future, (*b, a, f, 2))
+        chex.assert_shape(self.agent_future_mask, (*b, a, f))
+        chex.assert_shape(self.agent_ref, (*b, a, 3))
+        chex.assert_shape(self.lane_points, (*b, n_lane, p, 2))
+        chex.assert_shape([self.lane_type, self.lane_stop, self.lane_mask], (*b, n_lane))
+        chex.assert_shape(self.lane_light, (*b, n_lane, h))
+        chex.assert_shape(self.lane_ref, (*b, n_lane, 3))
+        chex.assert_shape(self.sign_points, (*b, n_sign, q, 2))
+        chex.assert_shape([self.sign_type, self.sign_mask], (*b, n_sign))
+        chex.assert_shape(self.sign_ref, (*b, n_sign, 3))
+        chex.assert_type([self.agent_hist, self.agent_future, self.agent_ref, self.lane_points,
+                          self.lane_ref, self.sign_points, self.sign_ref], jnp.float32)
+        chex.assert_type([self.agent_type, self.agent_id, self.lane_type, self.lane_light,
+                          self.sign_type, self.scene_index], jnp.int32)
+        chex.assert_type([self.agent_mask, self.agent_is_target, self.agent_future_mask,
+                          self.lane_mask, self.lane_stop, self.sign_mask], jnp.bool_)
+        chex.assert_shape(self.scene_index, b)
+        sizes = {"agent": a, "lane": n_lane, "sign": n_sign}
+        if set(self.edges) != set(EDGE_TYPES):
+            raise AssertionError(f"edge types {sorted(self.edges)} != {sorted(EDGE_TYPES)}")
+        for name, es in self.edges.items():
+            et = EdgeType(name)
+            k = es.src.shape[-1]
+            chex.assert_shape([es.src, es.mask], (*b, sizes[et.dst], k))
+            chex.assert_shape(es.pose, (*b, sizes[et.dst], k, 4))
+            chex.assert_type(es.src, jnp.int32)
+            chex.assert_type(es.mask, jnp.bool_)
+            chex.assert_type(es.pose, jnp.float32)
+        for name, count in self.num_truncated.items():
+            chex.assert_shape(count, b)
+            chex.assert_type(count, jnp.int32)
+        return self
+
+
+# A Batch is a SceneGraph whose arrays carry a leading batch axis (see ``collate``).
+Batch = SceneGraph
+
+
+def collate(graphs: list[SceneGraph]) -> Batch:
+    """Stacks per-scene graphs (numpy) into a ``Batch`` with a leading batch axis."""
+    if not graphs:
+        raise ValueError("collate needs at least one graph")
+    return _tree_stack(graphs)
+
+
+def _tree_stack(graphs: list[SceneGraph]) -> Batch:
+    import jax
+
+    return jax.tree.map(lambda *xs: np.stack(xs), *graphs)
+
+
+@flax.struct.dataclass
+class Prediction:
+    """Output of the jitted batch inference function.
+
+    Attributes:
+      trajectories: float32 [B, A, K, F, 2]  global-frame positions, modes sorted by
+                                             probability (most likely first).
+      probabilities: float32 [B, A, K]       mode probabilities (softmax), sorted descending.
+      target_mask: bool [B, A]               which rows are prediction targets.
+    """
+
+    trajectories: chex.Array
+    probabilities: chex.Array
+    target_mask: chex.Array
