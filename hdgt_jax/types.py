@@ -126,7 +126,17 @@ EDGE_TYPES: tuple[str, ...] = tuple(e.value for e in EdgeType)
 NODE_TYPES: tuple[str, ...] = ("agent", "lane", "sign")
 
 # Per-step agent history feature channels (agent frame), see SceneGraph.agent_hist.
-AGENT_FEATURES: tuple[str, ...] = ("x", "y", "vx", "vy", "cos_h", "sin_h", "length", "width", "valid")
+AGENT_FEATURES: tuple[str, ...] = (
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "cos_h",
+    "sin_h",
+    "length",
+    "width",
+    "valid",
+)
 
 
 # ----------------------------------------------------------------------------------------
@@ -269,8 +279,11 @@ def _validate_scene(scene: Scene) -> None:
     for name, shape in expected.items():
         got = getattr(a, name.split(".")[1]).shape
         if got != shape:
-            _fail(scene, name, f"shape {got} is inconsistent with {n} agents x {t} steps: "
-                  f"expected {shape}")
+            _fail(
+                scene,
+                name,
+                f"shape {got} is inconsistent with {n} agents x {t} steps: expected {shape}",
+            )
     if not 0 <= scene.current_step < t:
         _fail(scene, "current_step", f"{scene.current_step} is outside the {t} steps")
     if len(np.unique(a.ids)) != n:
@@ -284,16 +297,24 @@ def _validate_scene(scene: Scene) -> None:
         _fail(scene, "agents.is_target", "no prediction target in the scene")
     not_current = a.is_target & ~a.valid[:, scene.current_step]
     if not_current.any():
-        _fail(scene, "agents.is_target", f"target agent id {int(a.ids[not_current][0])} is not "
-              f"valid at the current step {scene.current_step}")
+        _fail(
+            scene,
+            "agents.is_target",
+            f"target agent id {int(a.ids[not_current][0])} is not "
+            f"valid at the current step {scene.current_step}",
+        )
     for name in ("xy", "vel", "heading", "length", "width"):
         values = getattr(a, name)
         finite = np.isfinite(values) if values.ndim == 2 else np.isfinite(values).all(-1)
         bad_mask = a.valid & ~finite
         if bad_mask.any():
             i, s = np.argwhere(bad_mask)[0]
-            _fail(scene, f"agents.{name}", f"non-finite value {values[i, s]!r} in a valid state "
-                  f"(agent id {int(a.ids[i])}, step {int(s)})")
+            _fail(
+                scene,
+                f"agents.{name}",
+                f"non-finite value {values[i, s]!r} in a valid state "
+                f"(agent id {int(a.ids[i])}, step {int(s)})",
+            )
 
     _validate_lanes(scene)
     _validate_signs(scene)
@@ -328,8 +349,11 @@ def _validate_lanes(scene: Scene) -> None:
         if lane.light is not None:
             light = np.asarray(lane.light)
             if light.shape != (scene.num_history,):
-                _fail(scene, f"lanes[{lane.id}].light", f"shape {light.shape} does not match the "
-                      f"{scene.num_history} observed steps")
+                _fail(
+                    scene,
+                    f"lanes[{lane.id}].light",
+                    f"shape {light.shape} does not match the {scene.num_history} observed steps",
+                )
             bad = [int(v) for v in light if int(v) not in light_states]
             if bad:
                 _fail(scene, f"lanes[{lane.id}].light", f"unknown traffic-light state {bad[0]}")
@@ -404,9 +428,10 @@ class SceneGraph:
     Edges:
       edges: dict edge-type name -> ``EdgeSet`` (see ``EDGE_TYPES``).
     Bookkeeping:
-      num_truncated: dict name -> int32 [] how many items padding cut: "agents", "lanes",
-                     "signs" (nodes farthest from the targets) and one entry per edge type
-                     (in-edges beyond the slot cap, farthest first).
+      num_truncated: dict name -> int32 [] how many items were dropped: "agents", "lanes",
+                     "signs" (nodes farthest from the targets, beyond the padding), one
+                     entry per edge type (in-edges beyond the slot cap, farthest first) and
+                     "agents_unobserved" (agents never valid in the history: no node).
       scene_index: int32 []           position of the scene in its split (for scene ids).
     """
 
@@ -450,8 +475,9 @@ class SceneGraph:
         p = self.lane_points.shape[-2]
         q = self.sign_points.shape[-2]
         chex.assert_shape(self.agent_hist, (*b, a, h, len(AGENT_FEATURES)))
-        chex.assert_shape([self.agent_type, self.agent_mask, self.agent_is_target,
-                           self.agent_id], (*b, a))
+        chex.assert_shape(
+            [self.agent_type, self.agent_mask, self.agent_is_target, self.agent_id], (*b, a)
+        )
         chex.assert_shape(self.agent_future, (*b, a, f, 2))
         chex.assert_shape(self.agent_future_mask, (*b, a, f))
         chex.assert_shape(self.agent_ref, (*b, a, 3))
@@ -462,12 +488,40 @@ class SceneGraph:
         chex.assert_shape(self.sign_points, (*b, n_sign, q, 2))
         chex.assert_shape([self.sign_type, self.sign_mask], (*b, n_sign))
         chex.assert_shape(self.sign_ref, (*b, n_sign, 3))
-        chex.assert_type([self.agent_hist, self.agent_future, self.agent_ref, self.lane_points,
-                          self.lane_ref, self.sign_points, self.sign_ref], jnp.float32)
-        chex.assert_type([self.agent_type, self.agent_id, self.lane_type, self.lane_light,
-                          self.sign_type, self.scene_index], jnp.int32)
-        chex.assert_type([self.agent_mask, self.agent_is_target, self.agent_future_mask,
-                          self.lane_mask, self.lane_stop, self.sign_mask], jnp.bool_)
+        chex.assert_type(
+            [
+                self.agent_hist,
+                self.agent_future,
+                self.agent_ref,
+                self.lane_points,
+                self.lane_ref,
+                self.sign_points,
+                self.sign_ref,
+            ],
+            jnp.float32,
+        )
+        chex.assert_type(
+            [
+                self.agent_type,
+                self.agent_id,
+                self.lane_type,
+                self.lane_light,
+                self.sign_type,
+                self.scene_index,
+            ],
+            jnp.int32,
+        )
+        chex.assert_type(
+            [
+                self.agent_mask,
+                self.agent_is_target,
+                self.agent_future_mask,
+                self.lane_mask,
+                self.lane_stop,
+                self.sign_mask,
+            ],
+            jnp.bool_,
+        )
         chex.assert_shape(self.scene_index, b)
         sizes = {"agent": a, "lane": n_lane, "sign": n_sign}
         if set(self.edges) != set(EDGE_TYPES):
@@ -480,7 +534,7 @@ class SceneGraph:
             chex.assert_type(es.src, jnp.int32)
             chex.assert_type(es.mask, jnp.bool_)
             chex.assert_type(es.pose, jnp.float32)
-        for name, count in self.num_truncated.items():
+        for count in self.num_truncated.values():
             chex.assert_shape(count, b)
             chex.assert_type(count, jnp.int32)
         return self

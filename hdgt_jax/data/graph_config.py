@@ -53,9 +53,11 @@ class GraphConfig:
     num_history: int = 10
     num_future: int = 30
     max_in_edges: Mapping[str, int] = dataclasses.field(
-        default_factory=lambda: dict(DEFAULT_MAX_IN_EDGES))
+        default_factory=lambda: dict(DEFAULT_MAX_IN_EDGES)
+    )
     radius_buffer_m: Mapping[int, float] = dataclasses.field(
-        default_factory=lambda: dict(DEFAULT_RADIUS_BUFFER_M))
+        default_factory=lambda: dict(DEFAULT_RADIUS_BUFFER_M)
+    )
 
     def __post_init__(self):
         missing = set(EDGE_TYPES) - set(self.max_in_edges)

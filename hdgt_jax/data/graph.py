@@ -1,0 +1,372 @@
+"""Scene -> padded heterogeneous ``SceneGraph`` (numpy, float64 maths, outside jit).
+
+Steps (HDGT_DESIGN.md sections 1, 2 and 7):
+
+1. Agents observed at least once in the history become nodes; missing observed steps are
+   interpolated (held constant before the first / after the last observation) and flagged.
+   Reference pose = last observed position and heading.
+2. Lanes longer than ``lane_split_m`` are cut into equal pieces; prev/next/left/right carry
+   over to the pieces. Long sign polylines (road lines, edges) are cut the same way (they
+   have no topology). Polylines are resampled to a fixed point count.
+3. Scenes larger than the padding lose the nodes farthest from the targets (targets are
+   never dropped), and every cut is counted in ``num_truncated``.
+4. Edges: agent i and node j are linked when dist(ref_i, ref_j) < eps_i with
+   eps_i = speed_i * future_horizon_s + buffer(type_i). Distances are between reference
+   points (a polyline's arc-length middle point, a polygon's centroid), as the paper states;
+   the authors' release uses the nearest polyline point instead. Lane-lane edges follow the
+   topology. Each destination keeps its ``max_in_edges[type]`` nearest in-edges.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hdgt_jax.data import polylines as pl
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.ops import geometry
+from hdgt_jax.types import EDGE_TYPES, EdgeSet, EdgeType, Scene, SceneGraph
+
+# Distances are rounded to this many metres before ordering, so that a rigidly transformed
+# copy of a scene (float round-off) orders equidistant candidates the same way.
+_DIST_DECIMALS = 6
+_IDENTITY_POSE = np.array([0.0, 0.0, 1.0, 0.0])
+_LANE_RELATIONS = {
+    EdgeType.LANE_NEXT: "next",
+    EdgeType.LANE_PREV: "prev",
+    EdgeType.LANE_LEFT: "left",
+    EdgeType.LANE_RIGHT: "right",
+}
+
+
+def build_graph(
+    scene: Scene, cfg: GraphConfig, scene_index: int = 0, float_dtype=np.float32
+) -> SceneGraph:
+    """Builds the padded graph of one scene. Raises ValueError on invalid scenes.
+
+    ``float_dtype`` is the dtype of the float arrays of the result (all maths is float64;
+    tests ask for float64 to check invariances below float32 round-off).
+    """
+    scene.validate()
+    _check_steps(scene, cfg)
+    agents = _agent_nodes(scene, cfg)
+    lanes = _lane_nodes(scene, cfg)
+    signs = _sign_nodes(scene, cfg)
+    truncated = {"agents_unobserved": agents.pop("unobserved")}
+    target_xy = agents["ref"][agents["is_target"], :2]
+    for name, nodes, limit in (
+        ("agents", agents, cfg.max_agents),
+        ("lanes", lanes, cfg.max_lanes),
+        ("signs", signs, cfg.max_signs),
+    ):
+        truncated[name] = _truncate(nodes, target_xy, limit, scene.scene_id, name)
+    edges = {}
+    for name in EDGE_TYPES:
+        edges[name], truncated[name] = _edge_set(EdgeType(name), agents, lanes, signs, scene, cfg)
+    return _assemble(agents, lanes, signs, edges, truncated, cfg, scene_index, float_dtype)
+
+
+def _check_steps(scene: Scene, cfg: GraphConfig) -> None:
+    for field, got, want in (
+        ("num_history", scene.num_history, cfg.num_history),
+        ("num_future", scene.num_future, cfg.num_future),
+    ):
+        if got != want:
+            raise ValueError(
+                f"scene {scene.scene_id!r}: field {field!r}: the scene has {got} steps, the "
+                f"graph config expects {want}"
+            )
+
+
+# ----------------------------------------------------------------------------------------
+# Nodes
+# ----------------------------------------------------------------------------------------
+
+
+def _interpolate_history(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fills invalid steps of ``values [H, C]`` linearly from the valid ones (ends held)."""
+    steps = np.arange(values.shape[0])
+    good = np.flatnonzero(valid)
+    return np.stack(
+        [np.interp(steps, good, values[good, c]) for c in range(values.shape[1])], axis=-1
+    )
+
+
+def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    a = scene.agents
+    h = scene.num_history
+    obs_valid = a.valid[:, :h]
+    observed = obs_valid.any(axis=1)
+    rows = np.flatnonzero(observed)
+    hist = np.zeros((len(rows), h, 9))
+    ref = np.zeros((len(rows), 3))
+    speed = np.zeros(len(rows))
+    for out, i in enumerate(rows):
+        valid = obs_valid[i]
+        last = int(np.flatnonzero(valid)[-1])
+        heading = a.heading[i, :h].copy()
+        heading[valid] = np.unwrap(heading[valid])
+        raw = np.concatenate(
+            [
+                a.xy[i, :h],
+                a.vel[i, :h],
+                heading[:, None],
+                a.length[i, :h, None],
+                a.width[i, :h, None],
+            ],
+            axis=-1,
+        )
+        raw = _interpolate_history(raw, valid)
+        ref[out] = (a.xy[i, last, 0], a.xy[i, last, 1], geometry.wrap_angle(a.heading[i, last]))
+        speed[out] = np.linalg.norm(a.vel[i, last])
+        dth = raw[:, 4] - ref[out, 2]
+        hist[out] = np.concatenate(
+            [
+                geometry.to_local(raw[:, :2], ref[out]),
+                geometry.rotate(raw[:, 2:4], -ref[out, 2]),
+                np.cos(dth)[:, None],
+                np.sin(dth)[:, None],
+                raw[:, 5:7],
+                valid[:, None],
+            ],
+            axis=-1,
+        )
+    fut_valid = a.valid[rows, h:]
+    future = geometry.to_local(np.nan_to_num(a.xy[rows, h:]), ref[:, None])
+    future = np.where(fut_valid[..., None], future, 0.0)
+    return {
+        "hist": hist,
+        "type": a.types[rows].astype(np.int32),
+        "is_target": a.is_target[rows],
+        "future": future,
+        "future_mask": fut_valid,
+        "ref": ref,
+        "id": a.ids[rows],
+        "speed": speed,
+        "unobserved": int((~observed).sum()),
+    }
+
+
+def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    """Splits lanes into pieces and maps their topology onto the pieces."""
+    pieces, owner, order = [], [], []
+    first_piece, last_piece, lane_pieces = {}, {}, {}
+    for lane in scene.lanes:
+        split = pl.split_polyline(np.asarray(lane.centerline, np.float64), cfg.lane_split_m)
+        ids = list(range(len(pieces), len(pieces) + len(split)))
+        lane_pieces[lane.id] = ids
+        first_piece[lane.id], last_piece[lane.id] = ids[0], ids[-1]
+        pieces.extend(split)
+        owner.extend([lane] * len(split))
+        order.extend(range(len(split)))
+    n = len(pieces)
+    adjacency = {rel: np.zeros((n, n), bool) for rel in _LANE_RELATIONS}  # [dst, src]
+    for p, (lane, k) in enumerate(zip(owner, order, strict=True)):
+        ids = lane_pieces[lane.id]
+        nxt = [ids[k + 1]] if k + 1 < len(ids) else [first_piece[j] for j in lane.next]
+        prv = [ids[k - 1]] if k > 0 else [last_piece[j] for j in lane.prev]
+        adjacency[EdgeType.LANE_NEXT][p, nxt] = True
+        adjacency[EdgeType.LANE_PREV][p, prv] = True
+        for rel, ids_of in ((EdgeType.LANE_LEFT, lane.left), (EdgeType.LANE_RIGHT, lane.right)):
+            for other in ids_of:
+                adjacency[rel][
+                    p, _overlapping_pieces(pieces[p], scene, other, lane_pieces, pieces)
+                ] = True
+    ref = np.array([pl.polyline_reference(p) for p in pieces]).reshape(n, 3)
+    points = np.array(
+        [
+            geometry.to_local(pl.resample_polyline(p, cfg.lane_points), r)
+            for p, r in zip(pieces, ref, strict=True)
+        ]
+    ).reshape(n, cfg.lane_points, 2)
+    light = np.array(
+        [
+            np.zeros(scene.num_history, np.int32) if lane.light is None else lane.light
+            for lane in owner
+        ],
+        np.int32,
+    ).reshape(n, scene.num_history)
+    return {
+        "points": points,
+        "type": np.array([lane.lane_type for lane in owner], np.int32),
+        "light": light,
+        "stop": np.array([lane.stop_controlled for lane in owner], bool),
+        "ref": ref,
+        "adjacency": adjacency,
+        "lane_id": np.array([lane.id for lane in owner], np.int64),
+    }
+
+
+def _overlapping_pieces(piece, scene, other_id, lane_pieces, pieces) -> list[int]:
+    """Pieces of lane ``other_id`` whose arc-length span overlaps the projection of ``piece``
+    onto that lane; none where the piece lies beyond the neighbour's ends."""
+    other = next(lane for lane in scene.lanes if lane.id == other_id)
+    line = np.asarray(other.centerline, np.float64)
+    s = pl.project_arc_length(line, np.stack([piece[0], piece[-1]]))
+    lo, hi = s.min(), s.max()
+    ids = lane_pieces[other_id]
+    bounds = np.linspace(0.0, pl.arc_length(line)[-1], len(ids) + 1)
+    return [
+        pid
+        for pid, a, b in zip(ids, bounds[:-1], bounds[1:], strict=True)
+        if min(hi, b) - max(lo, a) > 1e-6
+    ]
+
+
+def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    shapes, types, refs = [], [], []
+    for sign in scene.signs:
+        pts = np.asarray(sign.points, np.float64)
+        if sign.is_polygon:
+            shapes.append(pl.resample_polygon(pts, cfg.sign_points))
+            refs.append(pl.polygon_reference(pts))
+            types.append(sign.sign_type)
+            continue
+        for piece in pl.split_polyline(pts, cfg.lane_split_m):
+            shapes.append(pl.resample_polyline(piece, cfg.sign_points))
+            refs.append(pl.polyline_reference(piece))
+            types.append(sign.sign_type)
+    n = len(shapes)
+    ref = np.array(refs).reshape(n, 3)
+    points = np.array([geometry.to_local(s, r) for s, r in zip(shapes, ref, strict=True)])
+    return {
+        "points": points.reshape(n, cfg.sign_points, 2),
+        "type": np.array(types, np.int32).reshape(n),
+        "ref": ref,
+    }
+
+
+def _truncate(nodes: dict, target_xy: np.ndarray, limit: int, scene_id: str, name: str) -> int:
+    """Keeps the ``limit`` nodes nearest to any target (targets first), in their original
+    order. Edits ``nodes`` in place and returns how many were cut."""
+    n = len(nodes["ref"])
+    if n <= limit:
+        return 0
+    dist = np.linalg.norm(nodes["ref"][:, None, :2] - target_xy[None], axis=-1).min(axis=1)
+    if "is_target" in nodes:
+        if nodes["is_target"].sum() > limit:
+            raise ValueError(
+                f"scene {scene_id!r}: field 'agents.is_target': {int(nodes['is_target'].sum())} "
+                f"targets do not fit into max_agents={limit}"
+            )
+        dist = np.where(nodes["is_target"], -1.0, dist)
+    keep = np.sort(np.argsort(np.round(dist, _DIST_DECIMALS), kind="stable")[:limit])
+    for key, value in list(nodes.items()):
+        if key == "adjacency":
+            nodes[key] = {rel: m[np.ix_(keep, keep)] for rel, m in value.items()}
+        else:
+            nodes[key] = value[keep]
+    return n - limit
+
+
+# ----------------------------------------------------------------------------------------
+# Edges
+# ----------------------------------------------------------------------------------------
+
+
+def agent_radius(agents: dict, cfg: GraphConfig, horizon_s: float) -> np.ndarray:
+    """eps_i = speed_i * horizon + buffer(type_i), metres, per agent node."""
+    buffer = np.array([cfg.radius_buffer_m[int(t)] for t in agents["type"]], np.float64)
+    return agents["speed"] * horizon_s + buffer
+
+
+def _edge_set(etype: EdgeType, agents, lanes, signs, scene, cfg) -> tuple[dict, int]:
+    nodes = {"agent": agents, "lane": lanes, "sign": signs}
+    src, dst = nodes[etype.src], nodes[etype.dst]
+    dist = np.linalg.norm(dst["ref"][:, None, :2] - src["ref"][None, :, :2], axis=-1)
+    if etype in _LANE_RELATIONS:
+        candidate = lanes["adjacency"][etype]
+    else:
+        eps = agent_radius(agents, cfg, scene.dt * scene.num_future)
+        # The agent's own radius decides, whichever end of the edge it is.
+        candidate = dist < (eps[:, None] if etype.dst == "agent" else eps[None, :])
+    index, mask = select_nearest(dist, candidate, cfg.max_in_edges[etype.value])
+    pose = (
+        geometry.delta_pose(src["ref"][index], dst["ref"][:, None])
+        if len(src["ref"])
+        else (np.zeros(index.shape + (4,)))
+    )
+    pose = np.where(mask[..., None], pose, _IDENTITY_POSE)
+    return {"src": index, "mask": mask, "pose": pose}, int(candidate.sum() - mask.sum())
+
+
+def select_nearest(dist: np.ndarray, candidate: np.ndarray, k: int):
+    """Per destination row, the ``k`` nearest candidate sources (ties by index).
+
+    Args:
+      dist: [N_dst, N_src] distances; candidate: bool [N_dst, N_src].
+    Returns:
+      index int64 [N_dst, k] (0 in unused slots) and mask bool [N_dst, k].
+    """
+    n_dst, n_src = dist.shape
+    if n_src == 0:
+        return np.zeros((n_dst, k), np.int64), np.zeros((n_dst, k), bool)
+    key = np.where(candidate, np.round(dist, _DIST_DECIMALS), np.inf)
+    order = np.argsort(key, axis=1, kind="stable")[:, :k]
+    mask = np.take_along_axis(candidate, order, axis=1)
+    if order.shape[1] < k:
+        pad = k - order.shape[1]
+        order = np.pad(order, ((0, 0), (0, pad)))
+        mask = np.pad(mask, ((0, 0), (0, pad)))
+    return np.where(mask, order, 0), mask
+
+
+# ----------------------------------------------------------------------------------------
+# Padding
+# ----------------------------------------------------------------------------------------
+
+
+def _pad(x: np.ndarray, n: int, dtype, fill=0) -> np.ndarray:
+    out = np.full((n,) + x.shape[1:], fill, dtype)
+    out[: len(x)] = x
+    return out
+
+
+def _assemble(
+    agents, lanes, signs, edges, truncated, cfg: GraphConfig, scene_index, f32
+) -> SceneGraph:
+    a, l_, s = cfg.max_agents, cfg.max_lanes, cfg.max_signs
+    sizes = {"agent": a, "lane": l_, "sign": s}
+    edge_sets = {}
+    for name, e in edges.items():
+        n_dst = sizes[EdgeType(name).dst]
+        pose = np.tile(_IDENTITY_POSE.astype(f32), (n_dst, e["src"].shape[1], 1))
+        pose[: len(e["pose"])] = e["pose"]
+        edge_sets[name] = EdgeSet(
+            src=_pad(e["src"], n_dst, np.int32), mask=_pad(e["mask"], n_dst, bool), pose=pose
+        )
+    n_agents = len(agents["ref"])
+    return SceneGraph(
+        agent_hist=_pad(agents["hist"], a, f32),
+        agent_type=_pad(agents["type"], a, np.int32),
+        agent_mask=_pad(np.ones(n_agents, bool), a, bool),
+        agent_is_target=_pad(agents["is_target"], a, bool),
+        agent_future=_pad(agents["future"], a, f32),
+        agent_future_mask=_pad(agents["future_mask"], a, bool),
+        agent_ref=_pad(agents["ref"], a, f32),
+        agent_id=_pad(agents["id"], a, np.int32, fill=-1),
+        lane_points=_pad(lanes["points"], l_, f32),
+        lane_type=_pad(lanes["type"], l_, np.int32),
+        lane_light=_pad(lanes["light"], l_, np.int32),
+        lane_stop=_pad(lanes["stop"], l_, bool),
+        lane_mask=_pad(np.ones(len(lanes["ref"]), bool), l_, bool),
+        lane_ref=_pad(lanes["ref"], l_, f32),
+        sign_points=_pad(signs["points"], s, f32),
+        sign_type=_pad(signs["type"], s, np.int32),
+        sign_mask=_pad(np.ones(len(signs["ref"]), bool), s, bool),
+        sign_ref=_pad(signs["ref"], s, f32),
+        edges=edge_sets,
+        num_truncated={k: np.int32(v) for k, v in truncated.items()},
+        scene_index=np.int32(scene_index),
+    )
+
+
+def graph_summary(graph: SceneGraph) -> dict:
+    """Per-scene counts for inspection: nodes, edges per type, truncation per kind."""
+    return {
+        "num_agents": int(graph.agent_mask.sum()),
+        "num_targets": int(graph.agent_is_target.sum()),
+        "num_lanes": int(graph.lane_mask.sum()),
+        "num_signs": int(graph.sign_mask.sum()),
+        "edges": {name: int(e.mask.sum()) for name, e in graph.edges.items()},
+        "truncated": {k: int(v) for k, v in graph.num_truncated.items()},
+    }

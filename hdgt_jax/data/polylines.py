@@ -1,0 +1,100 @@
+"""Polyline and polygon helpers for graph building (numpy, float64).
+
+A polyline is an ``[N, 2]`` array of points in order; a polygon is an ``[N, 2]`` array of its
+vertices, implicitly closed (the first vertex is not repeated).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc length ``[N]`` of a polyline, starting at 0."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=-1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def interpolate_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points ``[M, 2]`` at arc lengths ``s [M]`` along a polyline (clamped to its ends)."""
+    cum = arc_length(points)
+    if cum[-1] <= 0.0:
+        return np.repeat(points[:1], len(np.atleast_1d(s)), axis=0)
+    keep = np.concatenate([[True], np.diff(cum) > 0])  # drop repeated points
+    cum, pts = cum[keep], points[keep]
+    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=-1)
+
+
+def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points equally spaced in arc length, first and last point kept."""
+    total = arc_length(points)[-1]
+    return interpolate_at(points, np.linspace(0.0, total, num))
+
+
+def resample_polygon(points: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points equally spaced along the closed perimeter, starting at vertex 0."""
+    closed = np.concatenate([points, points[:1]], axis=0)
+    total = arc_length(closed)[-1]
+    return interpolate_at(closed, np.linspace(0.0, total, num, endpoint=False))
+
+
+def split_polyline(points: np.ndarray, max_length: float) -> list[np.ndarray]:
+    """Cuts a polyline into ``ceil(length / max_length)`` pieces of equal arc length.
+
+    Each piece keeps the original points that fall inside it plus the interpolated cut points,
+    so consecutive pieces share their cut point and every piece is at most ``max_length`` long.
+    """
+    cum = arc_length(points)
+    total = cum[-1]
+    num = max(1, int(np.ceil(total / max_length - 1e-9)))
+    if num == 1:
+        return [points]
+    cuts = np.linspace(0.0, total, num + 1)
+    pieces = []
+    for start, end in zip(cuts[:-1], cuts[1:], strict=True):
+        inner = (cum > start) & (cum < end)
+        ends = interpolate_at(points, np.array([start, end]))
+        pieces.append(np.concatenate([ends[:1], points[inner], ends[1:]], axis=0))
+    return pieces
+
+
+def polyline_reference(points: np.ndarray) -> np.ndarray:
+    """Reference pose (x, y, theta) of a polyline: its arc-length middle point and the
+    direction from its first to its last point."""
+    mid = interpolate_at(points, np.array([arc_length(points)[-1] / 2]))[0]
+    d = points[-1] - points[0]
+    return np.array([mid[0], mid[1], np.arctan2(d[1], d[0])])
+
+
+def polygon_reference(points: np.ndarray) -> np.ndarray:
+    """Reference pose of a polygon: its area centroid and the direction of its longest edge.
+
+    Ties between (near) equally long edges go to the first in vertex order, so that the
+    choice does not depend on float round-off of a rotated copy.
+    """
+    nxt = np.roll(points, -1, axis=0)
+    edges = nxt - points
+    lengths = np.linalg.norm(edges, axis=-1)
+    longest = int(np.argmax(lengths >= lengths.max() - 1e-6))
+    cross = points[:, 0] * nxt[:, 1] - nxt[:, 0] * points[:, 1]
+    area = cross.sum() / 2
+    if abs(area) > 1e-9:
+        centroid = ((points + nxt) * cross[:, None]).sum(0) / (6 * area)
+    else:  # degenerate (collinear) polygon
+        centroid = points.mean(0)
+    e = edges[longest]
+    return np.array([centroid[0], centroid[1], np.arctan2(e[1], e[0])])
+
+
+def project_arc_length(points: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Arc length along ``points`` of the closest point to each query point ``[M, 2]``."""
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    denom = np.maximum((ab**2).sum(-1), 1e-12)
+    t = np.clip(((query[:, None] - a[None]) * ab[None]).sum(-1) / denom, 0.0, 1.0)  # [M, S]
+    closest = a[None] + t[..., None] * ab[None]
+    d2 = ((closest - query[:, None]) ** 2).sum(-1)
+    seg = np.argmin(d2, axis=1)
+    cum = arc_length(points)
+    seg_len = np.sqrt(denom)[seg]
+    return cum[seg] + t[np.arange(len(query)), seg] * seg_len

@@ -1,0 +1,407 @@
+"""Graph building and padding: shapes, invariances, masks, radius and cap rules, truncation,
+lane splitting, interpolation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hdgt_jax.data import polylines as pl
+from hdgt_jax.data.graph import agent_radius, build_graph
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.ops import geometry
+from hdgt_jax.types import EDGE_TYPES, EdgeType, Lane, Scene, collate
+from tests.scene_factory import random_scene, transform_scene
+
+SMALL = GraphConfig(
+    max_agents=8,
+    max_lanes=16,
+    max_signs=6,
+    lane_points=10,
+    sign_points=8,
+    lane_split_m=15.0,
+    max_in_edges={**GraphConfig().max_in_edges, "lane2agent": 6, "agent2agent": 4},
+)
+ROOMY = dataclasses.replace(
+    SMALL, max_agents=64, max_lanes=128, max_signs=64, max_in_edges={k: 64 for k in EDGE_TYPES}
+)
+seeds = st.integers(0, 2**31 - 1)
+
+
+def _graph64(scene, cfg=SMALL):
+    return build_graph(scene, cfg, float_dtype=np.float64)
+
+
+def test_shapes_and_dtypes_of_graph_and_batch():
+    g = build_graph(random_scene(1), SMALL, scene_index=3)
+    g.validate()
+    a, h, f = SMALL.max_agents, SMALL.num_history, SMALL.num_future
+    chex.assert_shape(g.agent_hist, (a, h, 9))
+    chex.assert_shape(g.agent_future, (a, f, 2))
+    chex.assert_shape(g.lane_points, (SMALL.max_lanes, SMALL.lane_points, 2))
+    chex.assert_shape(g.sign_points, (SMALL.max_signs, SMALL.sign_points, 2))
+    for name in EDGE_TYPES:
+        dst = {"agent": a, "lane": SMALL.max_lanes, "sign": SMALL.max_signs}[EdgeType(name).dst]
+        chex.assert_shape(g.edges[name].src, (dst, SMALL.max_in_edges[name]))
+        chex.assert_shape(g.edges[name].pose, (dst, SMALL.max_in_edges[name], 4))
+    assert int(g.scene_index) == 3
+    batch = collate([g, build_graph(random_scene(2), SMALL, scene_index=4)])
+    batch.validate()
+    chex.assert_shape(batch.agent_hist, (2, a, h, 9))
+    chex.assert_shape(batch.edges["lane_next"].mask, (2, SMALL.max_lanes, 4))
+    np.testing.assert_array_equal(batch.scene_index, [3, 4])
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    seed=seeds, rotation=st.floats(-np.pi, np.pi), tx=st.floats(-5e3, 5e3), ty=st.floats(-5e3, 5e3)
+)
+def test_rigid_transform_leaves_features_and_delta_pose_unchanged(seed, rotation, tx, ty):
+    scene = random_scene(seed)
+    g0 = _graph64(scene)
+    g1 = _graph64(transform_scene(scene, rotation, (tx, ty)))
+    for field in ("agent_hist", "agent_future", "lane_points", "sign_points"):
+        np.testing.assert_allclose(getattr(g1, field), getattr(g0, field), atol=1e-6, err_msg=field)
+    for name in EDGE_TYPES:
+        np.testing.assert_array_equal(g1.edges[name].src, g0.edges[name].src, err_msg=name)
+        np.testing.assert_array_equal(g1.edges[name].mask, g0.edges[name].mask, err_msg=name)
+        np.testing.assert_allclose(
+            g1.edges[name].pose, g0.edges[name].pose, atol=1e-6, err_msg=name
+        )
+    for node in ("agent", "lane", "sign"):
+        mask = getattr(g0, f"{node}_mask")
+        moved = geometry.transform_poses(getattr(g0, f"{node}_ref")[mask], rotation, (tx, ty))
+        got = getattr(g1, f"{node}_ref")[mask]
+        np.testing.assert_allclose(got[:, :2], moved[:, :2], atol=1e-6)
+        np.testing.assert_allclose(geometry.wrap_angle(got[:, 2] - moved[:, 2]), 0, atol=1e-9)
+
+
+def _node_counts(g):
+    return {
+        "agent": int(g.agent_mask.sum()),
+        "lane": int(g.lane_mask.sum()),
+        "sign": int(g.sign_mask.sum()),
+    }
+
+
+def _candidates(scene, g, etype: EdgeType):
+    """Independent reference: bool [N_dst, N_src] over real nodes, and distances."""
+    n = _node_counts(g)
+    refs = {k: getattr(g, f"{k}_ref")[: n[k]] for k in n}
+    dist = np.linalg.norm(refs[etype.dst][:, None, :2] - refs[etype.src][None, :, :2], axis=-1)
+    row = {int(i): r for r, i in enumerate(scene.agents.ids)}
+    rows = [row[int(i)] for i in g.agent_id[: n["agent"]]]
+    h = scene.num_history
+    speed = []
+    for r in rows:
+        last = np.flatnonzero(scene.agents.valid[r, :h])[-1]
+        speed.append(np.linalg.norm(scene.agents.vel[r, last]))
+    agents = {"speed": np.array(speed), "type": g.agent_type[: n["agent"]]}
+    eps = agent_radius(agents, SMALL, scene.dt * scene.num_future)
+    return dist < (eps[:, None] if etype.dst == "agent" else eps[None, :]), dist
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=seeds)
+def test_masks_radius_rule_cap_order_and_truncation_counts(seed):
+    scene = random_scene(seed, num_agents=14, num_lanes=10, num_signs=8)
+    g = _graph64(scene)
+    n = _node_counts(g)
+    sizes = {"agent": SMALL.max_agents, "lane": SMALL.max_lanes, "sign": SMALL.max_signs}
+    for name in EDGE_TYPES:
+        et, e = EdgeType(name), g.edges[name]
+        # Valid slots point at real sources and live on real destinations.
+        assert (e.src[e.mask] < n[et.src]).all(), name
+        assert not e.mask[n[et.dst] :].any(), name
+        # Padded slots are safe: index 0, identity pose.
+        assert (e.src[~e.mask] == 0).all() and (e.src < sizes[et.src]).all()
+        np.testing.assert_array_equal(e.pose[~e.mask], np.tile([0, 0, 1, 0], ((~e.mask).sum(), 1)))
+        if et.value.startswith("lane_"):
+            continue
+        candidate, dist = _candidates(scene, g, et)
+        kept = np.zeros_like(candidate)
+        rows, slots = np.nonzero(e.mask)
+        kept[rows, e.src[rows, slots]] = True
+        assert (candidate | ~kept).all(), f"{name}: an edge breaks the radius rule"
+        assert int(g.num_truncated[name]) == int(candidate.sum() - kept.sum()), name
+        for v in range(n[et.dst]):
+            cut = candidate[v] & ~kept[v]
+            if cut.any():
+                assert dist[v, kept[v]].max() <= dist[v, cut].min() + 1e-9, name
+                assert kept[v].sum() == SMALL.max_in_edges[name]
+        # Slots are nearest first.
+        if n[et.src]:
+            d = np.take_along_axis(dist, e.src[: n[et.dst]], 1)
+            both = e.mask[: n[et.dst], 1:] & e.mask[: n[et.dst], :-1]
+            assert (np.diff(d, axis=1)[both] >= -1e-9).all(), name
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=seeds)
+def test_node_truncation_keeps_targets_and_nearest_and_counts_cuts(seed):
+    scene = random_scene(seed, num_agents=20, num_lanes=12, num_signs=10)
+    small, roomy = _graph64(scene), _graph64(scene, ROOMY)
+    targets = scene.agents.ids[scene.agents.is_target]
+    assert set(targets) <= set(small.agent_id[small.agent_mask])
+    target_xy = small.agent_ref[small.agent_is_target][:, :2]
+
+    def dist(refs):
+        return np.linalg.norm(refs[:, None, :2] - target_xy[None], axis=-1).min(1)
+
+    for node, key in (("agent", "agents"), ("lane", "lanes"), ("sign", "signs")):
+        total = int(getattr(roomy, f"{node}_mask").sum())
+        kept = int(getattr(small, f"{node}_mask").sum())
+        assert int(small.num_truncated[key]) == total - kept
+        assert int(roomy.num_truncated[key]) == 0
+        # Every kept non-target node is at least as near to the targets as every cut one.
+        all_refs = getattr(roomy, f"{node}_ref")[:total]
+        kept_refs = getattr(small, f"{node}_ref")[:kept]
+        is_kept = (np.abs(all_refs[:, None] - kept_refs[None]).max(-1) < 1e-9).any(1)
+        if node == "agent":
+            is_kept_nt = is_kept & ~roomy.agent_is_target[:total]
+            cut = ~is_kept
+        else:
+            is_kept_nt, cut = is_kept, ~is_kept
+        if cut.any() and is_kept_nt.any():
+            assert dist(all_refs[is_kept_nt]).max() <= dist(all_refs[cut]).min() + 1e-6
+
+
+def test_too_many_targets_is_an_error():
+    scene = random_scene(5, num_agents=12)
+    a = dataclasses.replace(
+        scene.agents,
+        is_target=np.ones(12, bool),
+        valid=np.ones_like(scene.agents.valid),
+        xy=np.nan_to_num(scene.agents.xy),
+    )
+    with pytest.raises(ValueError, match="max_agents"):
+        build_graph(dataclasses.replace(scene, agents=a), SMALL)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=seeds)
+def test_more_padding_changes_no_real_content(seed):
+    scene = random_scene(seed, num_agents=6, num_lanes=4, num_signs=3)
+    bigger = dataclasses.replace(
+        ROOMY, max_in_edges={k: v + 3 for k, v in ROOMY.max_in_edges.items()}
+    )
+    g0, g1 = _graph64(scene, ROOMY), _graph64(scene, bigger)
+    for field in (
+        "agent_hist",
+        "agent_ref",
+        "agent_future",
+        "lane_points",
+        "lane_ref",
+        "sign_points",
+        "sign_ref",
+    ):
+        x0 = getattr(g0, field)
+        np.testing.assert_array_equal(getattr(g1, field)[: len(x0)], x0)
+    for name in EDGE_TYPES:
+        e0, e1 = g0.edges[name], g1.edges[name]
+        k = e0.src.shape[1]
+        np.testing.assert_array_equal(e1.src[: len(e0.src), :k], e0.src)
+        np.testing.assert_array_equal(e1.mask[: len(e0.src), :k], e0.mask)
+        assert not e1.mask[:, k:].any() and not e1.mask[len(e0.src) :].any()
+
+
+def _global_piece(g, p):
+    return geometry.to_global(g.lane_points[p], g.lane_ref[p])
+
+
+def _one_lane_scene(lanes):
+    scene = random_scene(0, num_agents=2, num_lanes=0, num_signs=0)
+    return dataclasses.replace(scene, lanes=tuple(lanes))
+
+
+@settings(max_examples=20, deadline=None)
+@given(length=st.floats(1.0, 200.0), split=st.floats(3.0, 40.0), n_pts=st.integers(2, 50))
+def test_split_polyline_pieces_are_short_and_cover_the_line(length, split, n_pts):
+    s = np.sort(np.concatenate([[0.0, length], np.linspace(0, length, n_pts)[1:-1]]))
+    line = np.stack([s, 0.01 * s**1.5], -1)
+    pieces = pl.split_polyline(line, split)
+    lengths = [pl.arc_length(p)[-1] for p in pieces]
+    assert len(pieces) == max(1, int(np.ceil(pl.arc_length(line)[-1] / split - 1e-9)))
+    assert max(lengths) <= split + 1e-9
+    np.testing.assert_allclose(sum(lengths), pl.arc_length(line)[-1], rtol=1e-9)
+    np.testing.assert_allclose(pieces[0][0], line[0])
+    np.testing.assert_allclose(pieces[-1][-1], line[-1])
+    for a, b in zip(pieces[:-1], pieces[1:], strict=True):
+        np.testing.assert_allclose(a[-1], b[0])
+
+
+def test_lane_pieces_chain_through_prev_next_and_keep_lane_topology():
+    straight = np.stack([np.linspace(0, 100, 40), np.zeros(40)], -1)
+    lanes = [
+        Lane(id=7, centerline=straight, next=(9,)),
+        Lane(id=9, centerline=straight + [100, 0], prev=(7,)),
+    ]
+    g = _graph64(_one_lane_scene(lanes), ROOMY)
+    n = int(g.lane_mask.sum())
+    assert n == 2 * int(np.ceil(100 / ROOMY.lane_split_m))
+    nxt, prv = g.edges["lane_next"], g.edges["lane_prev"]
+    # Walk the next chain from the first piece: it visits every piece in order, once.
+    order, p = [0], 0
+    while nxt.mask[p].any():
+        assert nxt.mask[p].sum() == 1
+        p = int(nxt.src[p][nxt.mask[p]][0])
+        order.append(p)
+    assert order == list(range(n))
+    for u, v in zip(order[:-1], order[1:], strict=True):
+        np.testing.assert_allclose(_global_piece(g, u)[-1], _global_piece(g, v)[0], atol=1e-9)
+        assert prv.mask[v].sum() == 1 and prv.src[v][prv.mask[v]][0] == u
+    np.testing.assert_allclose(_global_piece(g, 0)[0], [0, 0], atol=1e-9)
+    np.testing.assert_allclose(_global_piece(g, n - 1)[-1], [200, 0], atol=1e-9)
+    assert not prv.mask[0].any() and not nxt.mask[n - 1].any()
+
+
+def test_left_right_relations_land_on_overlapping_pieces():
+    xs = np.linspace(0, 100, 60)
+    right = np.stack([xs, np.zeros_like(xs)], -1)
+    left = np.stack([xs[:45] + 7.0, np.full(45, 3.5)], -1)  # shorter, shifted: other cut points
+    lanes = [Lane(id=1, centerline=right, left=(2,)), Lane(id=2, centerline=left, right=(1,))]
+    g = _graph64(_one_lane_scene(lanes), ROOMY)
+    spans = {}
+    for p in range(int(g.lane_mask.sum())):
+        pts = _global_piece(g, p)
+        spans[p] = (pts[0, 0], pts[-1, 0])
+    for name in ("lane_left", "lane_right"):
+        e = g.edges[name]
+        assert e.mask.any()
+        for v, k in zip(*np.nonzero(e.mask), strict=True):
+            u = int(e.src[v, k])
+            (a0, a1), (b0, b1) = spans[u], spans[v]
+            assert min(a1, b1) - max(a0, b0) > 0, (name, u, v)
+            assert abs(_global_piece(g, u)[0, 1] - _global_piece(g, v)[0, 1]) == pytest.approx(3.5)
+    # Each piece of the right lane that lies beside the left lane has a left neighbour.
+    left_e = g.edges["lane_left"]
+    for p, (a0, a1) in spans.items():
+        beside = _global_piece(g, p)[0, 1] == 0 and min(a1, 7 + xs[44]) - max(a0, 7) > 1e-6
+        assert left_e.mask[p].any() == beside
+
+
+def test_missing_observed_steps_are_interpolated_and_flagged():
+    scene = random_scene(3, num_agents=4, missing_prob=0.0)
+    a = scene.agents
+    valid = a.valid.copy()
+    valid[0, 4] = False
+    valid[0, 0] = False
+    xy = a.xy.copy()
+    xy[0, 4] = np.nan
+    scene = dataclasses.replace(scene, agents=dataclasses.replace(a, valid=valid, xy=xy))
+    g = _graph64(scene, ROOMY)
+    row = int(np.flatnonzero(g.agent_id == a.ids[0])[0])
+    hist = g.agent_hist[row]
+    np.testing.assert_array_equal(hist[:, 8], valid[0, : scene.num_history])
+    np.testing.assert_allclose(hist[4, :2], (hist[3, :2] + hist[5, :2]) / 2, atol=1e-9)
+    np.testing.assert_allclose(hist[0, :2], hist[1, :2], atol=1e-12)
+    # Future labels are in the agent frame and map back onto the scene.
+    fut = geometry.to_global(g.agent_future[row], g.agent_ref[row])
+    m = g.agent_future_mask[row]
+    np.testing.assert_allclose(fut[m], a.xy[0, scene.num_history :][m], atol=1e-9)
+    assert np.isfinite(g.agent_hist).all() and np.isfinite(g.agent_future).all()
+
+
+def test_unobserved_agents_are_counted():
+    scene = random_scene(4, num_agents=6, missing_prob=0.0)
+    a = scene.agents
+    non_target = int(np.flatnonzero(~a.is_target)[0])
+    valid = a.valid.copy()
+    valid[non_target, : scene.num_history] = False
+    g = _graph64(dataclasses.replace(scene, agents=dataclasses.replace(a, valid=valid)), ROOMY)
+    assert int(g.num_truncated["agents_unobserved"]) == 1
+    assert int(g.agent_mask.sum()) == 5
+    assert a.ids[non_target] not in g.agent_id
+
+
+# ----------------------------------------------------------------------------------------
+# Bad input
+# ----------------------------------------------------------------------------------------
+
+
+def _agents_with(scene: Scene, **changes) -> Scene:
+    return dataclasses.replace(scene, agents=dataclasses.replace(scene.agents, **changes))
+
+
+def _bad_cases():
+    s = random_scene(11, num_agents=5, num_lanes=4, num_signs=2, missing_prob=0.0)
+    a = s.agents
+    nan_xy = a.xy.copy()
+    nan_xy[1, 2, 0] = np.nan
+    inf_heading = a.heading.copy()
+    inf_heading[0, 3] = np.inf
+    bad_types = a.types.copy()
+    bad_types[2] = 17
+    empty = dataclasses.replace(
+        a,
+        **{
+            k: getattr(a, k)[:0]
+            for k in (
+                "ids",
+                "types",
+                "xy",
+                "vel",
+                "heading",
+                "length",
+                "width",
+                "valid",
+                "is_target",
+            )
+        },
+    )
+    lane0 = s.lanes[0]
+    return {
+        "no agents": (dataclasses.replace(s, agents=empty), "agents.ids"),
+        "no target": (_agents_with(s, is_target=np.zeros(5, bool)), "agents.is_target"),
+        "nan coordinate": (_agents_with(s, xy=nan_xy), "agents.xy"),
+        "inf heading": (_agents_with(s, heading=inf_heading), "agents.heading"),
+        "unknown agent type": (_agents_with(s, types=bad_types), "agents.types"),
+        "short lane": (
+            dataclasses.replace(
+                s,
+                lanes=(dataclasses.replace(lane0, centerline=lane0.centerline[:1]),) + s.lanes[1:],
+            ),
+            f"lanes[{lane0.id}]",
+        ),
+        "short sign": (
+            dataclasses.replace(
+                s, signs=(dataclasses.replace(s.signs[0], points=s.signs[0].points[:1]),)
+            ),
+            f"signs[{s.signs[0].id}]",
+        ),
+        "dangling lane id": (
+            dataclasses.replace(s, lanes=(dataclasses.replace(lane0, next=(999,)),) + s.lanes[1:]),
+            f"lanes[{lane0.id}].next",
+        ),
+        "unknown sign type": (
+            dataclasses.replace(s, signs=(dataclasses.replace(s.signs[0], sign_type=99),)),
+            f"signs[{s.signs[0].id}].sign_type",
+        ),
+        "inconsistent lengths": (_agents_with(s, heading=a.heading[:, :-1]), "agents.heading"),
+        "inconsistent agent count": (_agents_with(s, types=a.types[:-1]), "agents.types"),
+        "bad light length": (
+            dataclasses.replace(
+                s, lanes=(dataclasses.replace(lane0, light=np.zeros(3, np.int32)),) + s.lanes[1:]
+            ),
+            f"lanes[{lane0.id}].light",
+        ),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_cases()))
+def test_bad_input_names_scene_and_field(case):
+    scene, field = _bad_cases()[case]
+    with pytest.raises(ValueError) as err:
+        build_graph(scene, SMALL)
+    assert field in str(err.value) and scene.scene_id in str(err.value)
+
+
+def test_step_count_mismatch_with_config_is_an_error():
+    scene = random_scene(2, num_history=11, num_future=80)
+    with pytest.raises(ValueError, match="num_history"):
+        build_graph(scene, SMALL)
