@@ -1,0 +1,73 @@
+"""Checkpoints: periodic keep-N, best-by-metric, restore of state and extra, step lookup."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax.training import train_state
+
+from hdgt_jax.checkpoints import Checkpoints, abstract_like
+
+
+def _state(value: float) -> train_state.TrainState:
+    params = {"w": jnp.full((3, 2), value), "b": jnp.arange(2.0)}
+    return train_state.TrainState.create(apply_fn=None, params=params, tx=optax.adam(1e-3))
+
+
+def _extra(step: int) -> dict:
+    return {"step": step, "rng": [1, 2], "epoch": 0, "index_in_epoch": step}
+
+
+def test_periodic_keeps_the_last_n_and_restores_state_and_extra(tmp_path):
+    ckpts = Checkpoints(str(tmp_path), keep=2)
+    for step in (1, 2, 3):
+        ckpts.save(step, _state(float(step)).replace(step=step), _extra(step))
+    ckpts.wait()
+    assert ckpts.periodic.all_steps() == [2, 3]
+    assert ckpts.latest_step() == 3
+    state, extra, step = ckpts.restore("latest", abstract_like(_state(0.0)))
+    assert step == 3 and extra == _extra(3)
+    assert int(state.step) == 3
+    np.testing.assert_array_equal(state.params["w"], np.full((3, 2), 3.0))
+    # The optimizer state comes back with the same structure.
+    assert jax.tree.structure(state.opt_state) == jax.tree.structure(_state(0.0).opt_state)
+    ckpts.close()
+
+
+def test_best_keeps_only_the_lowest_metric(tmp_path):
+    ckpts = Checkpoints(str(tmp_path), keep=1, best_metric="minFDE")
+    assert ckpts.best_value() is None
+    assert ckpts.save_if_best(10, _state(1.0), _extra(10), {"minFDE": 2.0})
+    assert not ckpts.save_if_best(20, _state(2.0), _extra(20), {"minFDE": 3.0})
+    assert ckpts.save_if_best(30, _state(3.0), _extra(30), {"minFDE": 1.5})
+    assert not ckpts.save_if_best(40, _state(4.0), _extra(40), {"minFDE": float("nan")})
+    ckpts.wait()
+    assert ckpts.best.all_steps() == [30]
+    assert ckpts.best_value() == pytest.approx(1.5)
+    state, _, step = ckpts.restore("best", abstract_like(_state(0.0)))
+    assert step == 30
+    np.testing.assert_array_equal(state.params["w"], np.full((3, 2), 3.0))
+    ckpts.close()
+    # A new manager on the same directory (a resumed run) knows the best value.
+    reopened = Checkpoints(str(tmp_path), keep=1, best_metric="minFDE")
+    assert reopened.best_value() == pytest.approx(1.5)
+    assert not reopened.save_if_best(50, _state(5.0), _extra(50), {"minFDE": 1.6})
+    reopened.close()
+
+
+def test_restore_by_step_and_clear_errors(tmp_path):
+    ckpts = Checkpoints(str(tmp_path), keep=3)
+    with pytest.raises(ValueError, match="no checkpoint in"):
+        ckpts.resolve("latest")
+    with pytest.raises(ValueError, match="no best checkpoint"):
+        ckpts.resolve("best")
+    ckpts.save(5, _state(5.0), _extra(5))
+    ckpts.wait()
+    _, _, step = ckpts.restore("5", abstract_like(_state(0.0)))
+    assert step == 5
+    with pytest.raises(ValueError, match=r"no checkpoint at step 6 .*available: \[5\]"):
+        ckpts.resolve(6)
+    with pytest.raises(ValueError, match="expected 'latest', 'best' or a step number"):
+        ckpts.resolve("newest")
+    ckpts.close()
