@@ -1,0 +1,561 @@
+"""From scenes to device batches: dataset dispatch, the preprocessing cache, batch iterators.
+
+* ``load_scenes`` picks the scene source of a dataset (synthetic today; the file-based loaders
+  register themselves in ``DATASETS``) and checks its data directory.
+* ``preprocess`` turns every scene of a split into a padded ``SceneGraph`` once and caches the
+  result on disk as ``.npz`` shards keyed by a hash of everything that decides the graphs.
+* ``train_batches`` / ``eval_batches`` cut a cached split into fixed-size batches. The order is
+  a pure function of ``(seed, epoch)``, so the position of a training run is its step alone.
+  ``Prefetcher`` runs any of them in a background thread.
+* ``make_mesh`` / ``shard_batch`` / ``replicate`` place batches and state on a 1-D data mesh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import queue
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any, Protocol
+
+import jax
+import numpy as np
+import tqdm
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.types import Batch, EdgeSet, Scene, SceneGraph, collate
+
+# Bump when the cached arrays change meaning (graph building, layout), so old caches are not
+# read as new ones.
+CACHE_FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+# ----------------------------------------------------------------------------------------
+# Scene sources and dataset dispatch
+# ----------------------------------------------------------------------------------------
+
+
+class SceneSource(Protocol):
+    """The scenes of one split, by index; ``describe`` identifies them for the cache key."""
+
+    dt: float
+    num_history: int
+    num_future: int
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, index: int) -> Scene: ...
+
+    def describe(self) -> dict[str, Any]: ...
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticSource:
+    """Procedurally generated scenes (``hdgt_jax.data.synthetic``); scene i is a pure function
+    of (split, seed, i), so nothing is stored and every split is reproducible."""
+
+    split: str
+    num_scenes: int
+    seed: int
+    preset: str
+
+    def __post_init__(self):
+        if self.num_scenes < 1:
+            raise ValueError(f"data.num_{self.split}_scenes must be >= 1, got {self.num_scenes}")
+        self.synthetic_config()  # fail early on an unknown preset
+
+    def synthetic_config(self):
+        from hdgt_jax.data import synthetic
+
+        presets = {"interaction": synthetic.INTERACTION_LIKE, "waymo": synthetic.WAYMO_LIKE}
+        if self.preset not in presets:
+            raise ValueError(
+                f"data.preset: unknown synthetic preset {self.preset!r}; known: {sorted(presets)}"
+            )
+        return presets[self.preset]
+
+    @property
+    def dt(self) -> float:
+        return float(self.synthetic_config().dt)
+
+    @property
+    def num_history(self) -> int:
+        return int(self.synthetic_config().num_history)
+
+    @property
+    def num_future(self) -> int:
+        return int(self.synthetic_config().num_future)
+
+    def __len__(self) -> int:
+        return self.num_scenes
+
+    def __getitem__(self, index: int) -> Scene:
+        from hdgt_jax.data import synthetic
+
+        if not 0 <= index < self.num_scenes:
+            raise IndexError(f"scene {index} outside the {self.num_scenes} {self.split} scenes")
+        return synthetic.make_scene(
+            index, split=self.split, seed=self.seed, cfg=self.synthetic_config()
+        )
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "dataset": "synthetic",
+            "split": self.split,
+            "num_scenes": self.num_scenes,
+            "seed": self.seed,
+            "generator": _jsonable(dataclasses.asdict(self.synthetic_config())),
+        }
+
+
+# Loaders of file-based datasets: name -> factory(data_dir, split, num_scenes) -> SceneSource.
+# ``num_scenes`` <= 0 means every scene of the split.
+DATASETS: dict[str, Callable[[str, str, int], SceneSource]] = {}
+
+
+def load_scenes(
+    dataset: str,
+    split: str,
+    *,
+    data_dir: str = "",
+    num_scenes: int = 0,
+    preset: str = "",
+    seed: int = 0,
+) -> SceneSource:
+    """Returns the scene source of ``split`` of ``dataset``.
+
+    Args:
+      dataset: "synthetic" or a name registered in ``DATASETS``.
+      split: "train", "val" or "test".
+      data_dir: root of the dataset files (file-based datasets only); it must exist and hold
+        at least one entry.
+      num_scenes: how many scenes (synthetic: required; file-based: <= 0 for all).
+      preset: synthetic generator preset ("interaction" or "waymo").
+      seed: synthetic generator seed.
+    """
+    if dataset == "synthetic":
+        return SyntheticSource(split=split, num_scenes=num_scenes, seed=seed, preset=preset)
+    check_data_dir(data_dir, dataset)
+    if dataset not in DATASETS:
+        known = ["synthetic", *sorted(DATASETS)]
+        raise ValueError(f"data.dataset: no loader for dataset {dataset!r}; known: {known}")
+    return DATASETS[dataset](data_dir, split, num_scenes)
+
+
+def check_data_dir(data_dir: str, dataset: str) -> None:
+    """Raises a ValueError naming the path when a dataset's directory is missing or empty."""
+    if not data_dir:
+        raise ValueError(
+            f"data.data_dir is not set: dataset {dataset!r} is read from files; pass "
+            f"--config.data.data_dir=/path/to/{dataset}"
+        )
+    if not os.path.isdir(data_dir):
+        raise ValueError(f"data.data_dir {data_dir!r} (dataset {dataset!r}) does not exist")
+    if not os.listdir(data_dir):
+        raise ValueError(f"data.data_dir {data_dir!r} (dataset {dataset!r}) is empty")
+
+
+# ----------------------------------------------------------------------------------------
+# Graph <-> flat arrays
+# ----------------------------------------------------------------------------------------
+
+
+def graph_to_arrays(graph: SceneGraph) -> dict[str, np.ndarray]:
+    """Flattens a (batched) graph into ``{"agent_hist": ..., "edges/lane2agent/src": ...}``."""
+    out: dict[str, np.ndarray] = {}
+    for field in dataclasses.fields(SceneGraph):
+        value = getattr(graph, field.name)
+        if field.name == "edges":
+            for name, es in value.items():
+                for part in ("src", "mask", "pose"):
+                    out[f"edges/{name}/{part}"] = np.asarray(getattr(es, part))
+        elif field.name == "num_truncated":
+            for name, count in value.items():
+                out[f"num_truncated/{name}"] = np.asarray(count)
+        else:
+            out[field.name] = np.asarray(value)
+    return out
+
+
+def arrays_to_graph(arrays: Mapping[str, np.ndarray]) -> SceneGraph:
+    """Inverse of ``graph_to_arrays``."""
+    plain: dict[str, Any] = {}
+    edges: dict[str, dict[str, np.ndarray]] = {}
+    truncated: dict[str, np.ndarray] = {}
+    for key, value in arrays.items():
+        parts = key.split("/")
+        if parts[0] == "edges":
+            edges.setdefault(parts[1], {})[parts[2]] = value
+        elif parts[0] == "num_truncated":
+            truncated[parts[1]] = value
+        else:
+            plain[key] = value
+    return SceneGraph(
+        **plain,
+        edges={name: EdgeSet(**parts) for name, parts in edges.items()},
+        num_truncated=truncated,
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# The preprocessing cache
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CachedSplit:
+    """A preprocessed split held in memory as stacked arrays (leading axis: scene).
+
+    Attributes:
+      arrays: flat ``graph_to_arrays`` layout, every array ``[N, ...]``.
+      scene_ids: the N dataset scene ids, in split order.
+      truncation: total of ``SceneGraph.num_truncated`` per kind over the split.
+      directory: where the shards live.
+    """
+
+    arrays: Mapping[str, np.ndarray]
+    scene_ids: tuple[str, ...]
+    truncation: Mapping[str, int]
+    directory: str
+
+    def __len__(self) -> int:
+        return len(self.scene_ids)
+
+    def batch(self, indices: np.ndarray) -> Batch:
+        """Gathers scenes into a numpy ``Batch``; index -1 gives a padding scene.
+
+        A padding scene is a copy of scene 0 with no prediction targets and no future labels
+        (``scene_index`` -1): it runs through the model like any scene but adds nothing to a
+        loss or a metric, which keeps every batch the same shape.
+        """
+        indices = np.asarray(indices)
+        pad = indices < 0
+        arrays = {k: v[np.where(pad, 0, indices)] for k, v in self.arrays.items()}
+        if pad.any():
+            for key in ("agent_is_target", "agent_future_mask"):
+                arrays[key] = np.where(_expand(pad, arrays[key]), False, arrays[key])
+            arrays["scene_index"] = np.where(pad, -1, arrays["scene_index"]).astype(np.int32)
+        return arrays_to_graph(arrays)
+
+
+def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
+def cache_key(source: SceneSource, graph_cfg: GraphConfig) -> str:
+    """A hash of everything that decides the cached graphs (source and graph config)."""
+    spec = {
+        "format": CACHE_FORMAT_VERSION,
+        "source": source.describe(),
+        "graph": _jsonable(dataclasses.asdict(graph_cfg)),
+    }
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def preprocess(
+    source: SceneSource,
+    graph_cfg: GraphConfig,
+    cache_dir: str,
+    *,
+    split: str,
+    shard_size: int = 256,
+    log: Callable[[str], None] = print,
+    progress: bool = True,
+) -> CachedSplit:
+    """Builds (once) and loads the padded graphs of a split.
+
+    The graphs go to ``cache_dir/<split>-<cache_key>/shard_XXXXX.npz`` plus a manifest; a later
+    call with the same source and graph config loads them instead of rebuilding. Shards are
+    written to a temporary directory and renamed into place at the end, so an interrupted
+    run never leaves a half-written cache behind (and concurrent writers do not clash).
+
+    Returns:
+      The split in memory; its truncation totals are printed with ``log``.
+    """
+    key = cache_key(source, graph_cfg)
+    directory = os.path.join(cache_dir, f"{split}-{key}")
+    if not os.path.exists(os.path.join(directory, MANIFEST)):
+        _build_cache(
+            source,
+            graph_cfg,
+            directory,
+            shard_size=shard_size,
+            progress=progress,
+            desc=f"preprocess {split}",
+        )
+        action = "built"
+    else:
+        action = "reused"
+    cached = load_cache(directory)
+    cut = {k: v for k, v in cached.truncation.items() if v}
+    log(
+        f"{split}: {action} cache {directory} ({len(cached)} scenes); padding truncated "
+        + (", ".join(f"{k}={v}" for k, v in sorted(cut.items())) if cut else "nothing")
+    )
+    return cached
+
+
+def _build_cache(
+    source: SceneSource,
+    graph_cfg: GraphConfig,
+    directory: str,
+    *,
+    shard_size: int,
+    progress: bool,
+    desc: str,
+) -> None:
+    from hdgt_jax.data.graph import build_graph
+
+    if shard_size < 1:
+        raise ValueError(f"data.shard_size must be >= 1, got {shard_size}")
+    parent = os.path.dirname(os.path.abspath(directory))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=os.path.basename(directory) + ".tmp-", dir=parent)
+    try:
+        shards, scene_ids, pending = [], [], []
+        truncation: dict[str, int] = {}
+        for index in tqdm.trange(len(source), desc=desc, disable=not progress, unit="scene"):
+            scene = source[index]
+            graph = build_graph(scene, graph_cfg, scene_index=index)
+            scene_ids.append(str(scene.scene_id))
+            for name, count in graph.num_truncated.items():
+                truncation[name] = truncation.get(name, 0) + int(count)
+            pending.append(graph)
+            if len(pending) == shard_size or index == len(source) - 1:
+                name = f"shard_{len(shards):05d}.npz"
+                np.savez(os.path.join(tmp, name), **graph_to_arrays(collate(pending)))
+                shards.append({"file": name, "num_scenes": len(pending)})
+                pending = []
+        manifest = {
+            "format": CACHE_FORMAT_VERSION,
+            "num_scenes": len(scene_ids),
+            "shards": shards,
+            "scene_ids": scene_ids,
+            "truncation": truncation,
+            "source": source.describe(),
+            "graph": _jsonable(dataclasses.asdict(graph_cfg)),
+        }
+        with open(os.path.join(tmp, MANIFEST), "w") as f:
+            json.dump(manifest, f, indent=1)
+        try:
+            os.rename(tmp, directory)
+        except OSError:
+            # Another process finished the same cache first; its copy is identical.
+            if not os.path.exists(os.path.join(directory, MANIFEST)):
+                raise
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+
+
+def load_cache(directory: str) -> CachedSplit:
+    """Loads the shards of a cache directory written by ``preprocess``."""
+    with open(os.path.join(directory, MANIFEST)) as f:
+        manifest = json.load(f)
+    if manifest.get("format") != CACHE_FORMAT_VERSION:
+        raise ValueError(
+            f"{directory}: cache format {manifest.get('format')} != "
+            f"{CACHE_FORMAT_VERSION}; delete the directory to rebuild it"
+        )
+    parts: list[dict[str, np.ndarray]] = []
+    for shard in manifest["shards"]:
+        with np.load(os.path.join(directory, shard["file"])) as data:
+            parts.append({k: data[k] for k in data.files})
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return CachedSplit(
+        arrays=arrays,
+        scene_ids=tuple(manifest["scene_ids"]),
+        truncation=manifest["truncation"],
+        directory=directory,
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    """Makes dataclass dicts JSON-stable (int keys -> str, tuples -> lists, numpy -> python)."""
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+# ----------------------------------------------------------------------------------------
+# Batch order
+# ----------------------------------------------------------------------------------------
+
+
+def steps_per_epoch(num_scenes: int, batch_size: int) -> int:
+    """Batches per epoch: every scene once, the last batch padded (``CachedSplit.batch``)."""
+    return math.ceil(num_scenes / batch_size)
+
+
+def epoch_order(
+    num_scenes: int, batch_size: int, *, epoch: int, seed: int, shuffle: bool = True
+) -> np.ndarray:
+    """The scene indices of one epoch as ``[steps_per_epoch, batch_size]``, -1 = padding.
+
+    The permutation is drawn from ``np.random.default_rng((seed, epoch))``: the same for every
+    run and process, independent of how many epochs came before.
+    """
+    order = np.arange(num_scenes)
+    if shuffle:
+        order = np.random.default_rng((seed, epoch)).permutation(num_scenes)
+    total = steps_per_epoch(num_scenes, batch_size) * batch_size
+    return np.concatenate([order, np.full(total - num_scenes, -1)]).reshape(-1, batch_size)
+
+
+def _process_slice(indices: np.ndarray, process_index: int, process_count: int) -> np.ndarray:
+    """This process's contiguous part of a global batch (multi-host data loading)."""
+    per_process = indices.shape[-1] // process_count
+    return indices[..., process_index * per_process : (process_index + 1) * per_process]
+
+
+def train_batches(
+    split: CachedSplit,
+    batch_size: int,
+    *,
+    seed: int,
+    start_step: int = 0,
+    process_index: int = 0,
+    process_count: int = 1,
+) -> Iterator[tuple[int, Batch]]:
+    """Endless shuffled epochs from global step ``start_step`` on: yields ``(step, batch)``.
+
+    Step s is batch ``s % steps_per_epoch`` of epoch ``s // steps_per_epoch``, so resuming at
+    a step reproduces the data an uninterrupted run would have seen. ``batch_size`` is the
+    global batch; each process gets its ``batch_size / process_count`` slice.
+    """
+    _check_divisible(batch_size, process_count, "processes")
+    per_epoch = steps_per_epoch(len(split), batch_size)
+    step = start_step
+    while True:
+        epoch, first = divmod(step, per_epoch)
+        order = epoch_order(len(split), batch_size, epoch=epoch, seed=seed)
+        for row in order[first:]:
+            yield step, split.batch(_process_slice(row, process_index, process_count))
+            step += 1
+
+
+def eval_batches(
+    split: CachedSplit,
+    batch_size: int,
+    *,
+    process_index: int = 0,
+    process_count: int = 1,
+    limit: int | None = None,
+) -> Iterator[Batch]:
+    """One pass over the split in order (the last batch padded); at most ``limit`` batches."""
+    _check_divisible(batch_size, process_count, "processes")
+    order = epoch_order(len(split), batch_size, epoch=0, seed=0, shuffle=False)
+    for row in order[:limit]:
+        yield split.batch(_process_slice(row, process_index, process_count))
+
+
+def _check_divisible(batch_size: int, count: int, what: str) -> None:
+    if batch_size < 1 or batch_size % count:
+        raise ValueError(
+            f"batch size {batch_size} must be a positive multiple of the {count} {what}"
+        )
+
+
+class Prefetcher:
+    """Runs an iterator in a background thread, ``size`` items ahead of the consumer.
+
+    ``transform`` (e.g. ``shard_batch``) also runs in the thread, so host-to-device copies
+    overlap with the training step. Exceptions of the producer are re-raised on ``next``.
+    Use as a context manager (or call ``close``) to stop the thread.
+    """
+
+    _DONE = object()
+
+    def __init__(
+        self, iterator: Iterator[Any], size: int = 2, transform: Callable[[Any], Any] | None = None
+    ):
+        if size < 1:
+            raise ValueError(f"train.prefetch must be >= 1, got {size}")
+        self._queue: queue.Queue = queue.Queue(maxsize=size)
+        self._stop = threading.Event()
+        self._iterator = iterator
+        self._transform = transform or (lambda x: x)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for item in self._iterator:
+                if not self._put(self._transform(item)):
+                    return
+            self._put(self._DONE)
+        except BaseException as e:  # handed to the consumer, which re-raises it
+            self._put(e)
+
+    def _put(self, item: Any) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __iter__(self) -> Prefetcher:
+        return self
+
+    def __next__(self) -> Any:
+        item = self._queue.get()
+        if item is self._DONE:
+            self._queue.put(item)  # later calls keep raising StopIteration
+            raise StopIteration
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def __enter__(self) -> Prefetcher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------
+# Placement on devices
+# ----------------------------------------------------------------------------------------
+
+
+def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A 1-D mesh with axis "data" over ``devices`` (default: all devices of all processes)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def shard_batch(batch: Batch, mesh: Mesh) -> Batch:
+    """Places this process's part of a global batch on the mesh, split on the batch axis.
+
+    Every leaf of ``batch`` holds this process's rows; the result is one global array per leaf
+    (rows of all processes), sharded ``PartitionSpec("data")``.
+    """
+    local_devices = mesh.local_mesh.devices.size
+    _check_divisible(int(batch.scene_index.shape[0]), local_devices, "local devices")
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x), batch)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Places a pytree (train state, parameters) fully replicated on the mesh."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
