@@ -1,0 +1,79 @@
+"""Default configuration: HDGT on synthetic INTERACTION-like scenes, sized for a laptop CPU.
+
+``python train.py --workdir DIR`` with this file trains for a few minutes on 2 CPU cores
+(preprocessing and compilation included) and ends well below the constant-velocity baseline
+it prints at the start. Paper-sized runs override the model and data sections (hidden 128,
+3-6 layers, batch 64, 30 epochs); dataset configs import this file and override fields.
+"""
+
+import ml_collections
+
+from hdgt_jax.data.graph_config import DEFAULT_MAX_IN_EDGES
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+
+    # Scenes and graph building. The graph sizes map onto GraphConfig fields.
+    config.data = ml_collections.ConfigDict()
+    config.data.dataset = "synthetic"  # or a file-based dataset (needs data_dir)
+    config.data.preset = "interaction"  # synthetic generator preset: "interaction" | "waymo"
+    config.data.data_dir = ""  # root of the dataset files (file-based datasets only)
+    config.data.cache_dir = ""  # preprocessed graphs; "" = WORKDIR/cache
+    config.data.num_train_scenes = 1024
+    config.data.num_val_scenes = 128
+    config.data.num_test_scenes = 128
+    config.data.shard_size = 256  # scenes per cache shard
+    config.data.max_agents = 16
+    config.data.max_lanes = 32
+    config.data.max_signs = 8
+    config.data.lane_points = 10
+    config.data.sign_points = 10
+    config.data.lane_split_m = 20.0
+    config.data.max_in_edges = ml_collections.ConfigDict(dict(DEFAULT_MAX_IN_EDGES))
+    config.data.max_in_edges.agent2agent = 8
+    config.data.max_in_edges.lane2agent = 8
+    config.data.max_in_edges.sign2agent = 4
+    config.data.max_in_edges.agent2lane = 4
+    config.data.max_in_edges.agent2sign = 4
+    # Adaptive radius buffers per agent type, m (paper Sec. 4.1.3).
+    config.data.radius_buffer_m = ml_collections.ConfigDict(
+        dict(vehicle=30.0, pedestrian=10.0, cyclist=20.0, other=10.0)
+    )
+
+    # HDGT constructor arguments (num_future comes from the data).
+    config.model = ml_collections.ConfigDict()
+    config.model.hidden = 64
+    config.model.num_layers = 2
+    config.model.num_heads = 4
+    config.model.num_modes = 6
+    config.model.frame = "relative"  # ablation: "fixed" (one scene frame)
+    config.model.use_map = True
+    config.model.heterogeneous = True
+    config.model.merge_lane_edges = False
+    config.model.aggregator = "attention"  # ablation: "gcn"
+
+    # AdamW with linear warm-up, then linear decay to 0 (paper Sec. 4.1.3).
+    config.optim = ml_collections.ConfigDict()
+    config.optim.learning_rate = 5e-4
+    config.optim.weight_decay = 1e-4
+    config.optim.warmup_epochs = 1.0
+    config.optim.clip_norm = 10.0
+
+    config.train = ml_collections.ConfigDict()
+    config.train.batch_size = 32  # global batch; a multiple of the device count
+    config.train.num_epochs = 20
+    config.train.num_steps = -1  # > 0 overrides num_epochs
+    config.train.eval_batch_size = 32
+    config.train.log_every = 20
+    config.train.eval_every = 160
+    config.train.checkpoint_every = 160
+    config.train.keep_checkpoints = 3
+    config.train.num_eval_plot_scenes = 3
+    config.train.prefetch = 2  # batches prepared ahead by the background thread
+    config.train.agent_drop_rate = 0.1  # agent-drop augmentation (non-target agents)
+    config.train.cls_weight = 0.1  # weight of the mode-classification loss
+    config.train.miss_threshold_m = 2.0  # miss rate: final displacement above this
+    config.train.debug_nan_at_step = -1  # >= 0: poison that step's batch (tests the NaN stop)
+    return config
