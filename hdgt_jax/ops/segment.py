@@ -1,0 +1,79 @@
+"""Masked reductions over dst-major slot layouts.
+
+A graph's in-edges of one type are stored dst-major: slot ``[v, k]`` is the k-th in-edge of
+destination v and ``mask[v, k]`` says whether it is real. Each row is a segment of fixed
+length K, so a segment softmax is a softmax along axis 1 restricted to the real slots.
+
+Padded slots may hold any finite or non-finite value: they never reach the outputs and
+never receive gradient. A row with no real slot (an empty segment) yields zeros.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+
+def masked_segment_softmax(scores: chex.Array, mask: chex.Array) -> chex.Array:
+    """Softmax over the real slots of every destination row.
+
+    Args:
+      scores: float [N, K, heads] attention logits per slot and head.
+      mask: bool [N, K] real slots.
+
+    Returns:
+      float [N, K, heads] weights: each head of a row sums to 1 over its real slots; zero at
+      padded slots and everywhere in rows without a real slot.
+    """
+    chex.assert_rank(scores, 3)
+    chex.assert_shape(mask, scores.shape[:2])
+    m = mask[..., None]
+    # Row maximum over real slots only; rows without any real slot get 0 instead of -inf.
+    row_max = jnp.max(jnp.where(m, scores, -jnp.inf), axis=1, keepdims=True)
+    row_max = jax.lax.stop_gradient(jnp.where(jnp.isfinite(row_max), row_max, 0.0))
+    # Double where: padded slots are replaced by the row maximum *before* exp (so neither the
+    # value nor its derivative can overflow or be NaN) and zeroed after it.
+    safe = jnp.where(m, scores, row_max)
+    expd = jnp.where(m, jnp.exp(safe - row_max), 0.0)
+    denom = jnp.sum(expd, axis=1, keepdims=True)
+    return expd / jnp.where(denom > 0, denom, 1.0)
+
+
+def masked_segment_mean(values: chex.Array, mask: chex.Array) -> chex.Array:
+    """Mean of the real slots of every destination row.
+
+    Args:
+      values: float [N, K, ...] per-slot values.
+      mask: bool [N, K] real slots.
+
+    Returns:
+      float [N, ...]: the mean over real slots; zeros for rows without a real slot.
+    """
+    chex.assert_shape(mask, values.shape[:2])
+    m = mask.reshape(mask.shape + (1,) * (values.ndim - 2))
+    total = jnp.sum(jnp.where(m, values, 0.0), axis=1)
+    count = jnp.sum(mask, axis=1).astype(values.dtype)
+    count = count.reshape(count.shape + (1,) * (values.ndim - 2))
+    return total / jnp.maximum(count, 1.0)
+
+
+def masked_segment_weighted_sum(
+    weights: chex.Array, values: chex.Array, mask: chex.Array
+) -> chex.Array:
+    """Per-head weighted sum of the real slots: ``out[n, h] = sum_k w[n, k, h] v[n, k, h]``.
+
+    Args:
+      weights: float [N, K, heads] (e.g. from ``masked_segment_softmax``).
+      values: float [N, K, heads, D].
+      mask: bool [N, K] real slots; padded values are dropped with a select, so even a
+        non-finite padded value cannot turn into NaN through ``0 * inf``.
+
+    Returns:
+      float [N, heads, D]; zeros for rows without a real slot.
+    """
+    chex.assert_rank(values, 4)
+    chex.assert_shape(weights, values.shape[:3])
+    chex.assert_shape(mask, values.shape[:2])
+    values = jnp.where(mask[:, :, None, None], values, 0.0)
+    return jnp.einsum("nkh,nkhd->nhd", weights, values)
