@@ -1,0 +1,199 @@
+"""Node encoders (paper Sec. 3.3): each node's input, in its own frame, -> one vector.
+
+* agents: a ResNet-like 1-D CNN over the history (3 stages x 2 residual blocks, widths
+  H/4, H/2, H as in LaneGCN's ActorNet, stride 2 between stages), max-pooled over time;
+* lanes and signs: a two-layer simplified PointNet over per-point (x, y, unit tangent)
+  features, with learnable sub-type embeddings; lanes add their traffic-light state over
+  the history and their stop-sign control;
+* ``ViewShift``: the initial edge feature e0(u -> v) = MLP_type(u)(concat[u0, DeltaPose]).
+
+Shape letters: N nodes, T history steps, P points, H ``hidden``, G parameter sets.
+"""
+
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+from hdgt_jax.model.layers import MLP, Conv1D, per_type, select_by_type
+from hdgt_jax.types import LaneType, LightState, SignType
+
+NUM_LANE_TYPES = len(LaneType)
+NUM_SIGN_TYPES = len(SignType)
+NUM_LIGHT_STATES = len(LightState)
+# Sign sub-types whose points form a closed polygon (their first point follows the last).
+_POLYGON_SIGN = np.array([SignType(i).is_polygon for i in range(NUM_SIGN_TYPES)])
+
+
+class ResidualBlock1D(nn.Module):
+    """conv3 -> LN -> ReLU -> conv3 -> LN, plus a (projected) shortcut, then ReLU."""
+
+    features: int
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x: chex.Array) -> chex.Array:
+        """x: [N, T, C] -> [N, ceil(T / stride), features]."""
+        y = Conv1D(self.features, 3, self.stride, name="conv_0")(x)
+        y = nn.relu(nn.LayerNorm(name="norm_0")(y))
+        y = Conv1D(self.features, 3, 1, name="conv_1")(y)
+        y = nn.LayerNorm(name="norm_1")(y)
+        if self.stride != 1 or x.shape[-1] != self.features:
+            x = Conv1D(self.features, 1, self.stride, use_bias=False, name="shortcut")(x)
+            x = nn.LayerNorm(name="shortcut_norm")(x)
+        return nn.relu(x + y)
+
+
+class HistoryCNN(nn.Module):
+    """The agent temporal encoder: 3 stages x 2 residual blocks, then max over time."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, hist: chex.Array) -> chex.Array:
+        """hist: [N, T, C] per-step features -> [N, hidden]."""
+        widths = (max(self.hidden // 4, 1), max(self.hidden // 2, 1), self.hidden)
+        x = hist
+        for stage, width in enumerate(widths):
+            for block in range(2):
+                stride = 2 if stage > 0 and block == 0 else 1
+                x = ResidualBlock1D(width, stride, name=f"stage{stage}_block{block}")(x)
+        return jnp.max(x, axis=-2)
+
+
+class AgentEncoder(nn.Module):
+    """Per-agent-type history CNN plus an agent-type embedding.
+
+    The embedding keeps the type visible to later layers when all agent types share one
+    CNN (``num_types == 1``).
+
+    Attributes:
+      hidden: output width H.
+      num_types: parameter sets of the CNN (one per ``AgentType``, or 1 to share).
+      num_agent_types: size of the type embedding table.
+    """
+
+    hidden: int
+    num_types: int
+    num_agent_types: int
+
+    @nn.compact
+    def __call__(self, hist: chex.Array, agent_type: chex.Array) -> chex.Array:
+        """hist: float [A, T, 9]; agent_type: int [A] -> [A, H]."""
+        stacked = per_type(HistoryCNN, self.num_types)(self.hidden, name="history_cnn")(hist)
+        x = select_by_type(stacked, jnp.minimum(agent_type, self.num_types - 1))
+        return x + nn.Embed(self.num_agent_types, self.hidden, name="type_embed")(agent_type)
+
+
+def _unit(v: chex.Array) -> chex.Array:
+    """Unit vectors along the last axis; zero vectors stay zero (double where, no NaN)."""
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    positive = sq > 0
+    return v * jnp.where(positive, 1.0 / jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def polyline_point_features(points: chex.Array, closed: chex.Array) -> chex.Array:
+    """Per-point PointNet inputs: position and unit tangent (central differences).
+
+    Args:
+      points: float [N, P, 2] in the node's frame, P >= 2.
+      closed: bool [N] polygons: the tangent wraps around (last point -> first).
+
+    Returns:
+      float [N, P, 4]: x, y, tangent x, tangent y.
+    """
+    nxt = jnp.roll(points, -1, axis=1)
+    prv = jnp.roll(points, 1, axis=1)
+    # Open polylines use one-sided differences at their two ends.
+    nxt_open = nxt.at[:, -1].set(points[:, -1])
+    prv_open = prv.at[:, 0].set(points[:, 0])
+    c = closed[:, None, None]
+    tangent = jnp.where(c, nxt, nxt_open) - jnp.where(c, prv, prv_open)
+    return jnp.concatenate([points, _unit(tangent)], axis=-1)
+
+
+class PointNet(nn.Module):
+    """Two simplified PointNet layers: per-point MLP, max-pool, concat back; final max-pool."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, feats: chex.Array) -> chex.Array:
+        """feats: [N, P, C] -> [N, hidden]."""
+        h = nn.relu(nn.LayerNorm(name="norm_0")(nn.Dense(self.hidden // 2, name="dense_0")(feats)))
+        pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
+        h = jnp.concatenate([h, pooled], axis=-1)
+        h = nn.relu(nn.LayerNorm(name="norm_1")(nn.Dense(self.hidden, name="dense_1")(h)))
+        return jnp.max(h, axis=1)
+
+
+class LaneEncoder(nn.Module):
+    """Lane pieces: PointNet geometry + lane-type embedding + light history + stop control."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(
+        self,
+        points: chex.Array,
+        lane_type: chex.Array,
+        light: chex.Array,
+        stop: chex.Array,
+    ) -> chex.Array:
+        """points: [L, P, 2]; lane_type: int [L]; light: int [L, T]; stop: bool [L] -> [L, H]."""
+        closed = jnp.zeros(points.shape[:1], bool)
+        geometry = PointNet(self.hidden, name="pointnet")(polyline_point_features(points, closed))
+        type_emb = nn.Embed(NUM_LANE_TYPES, self.hidden // 4, name="type_embed")(lane_type)
+        # One-hot states of every history step, flattened: the MLP sees when a light changed.
+        light_feat = nn.one_hot(light, NUM_LIGHT_STATES).reshape(light.shape[0], -1)
+        ctx = jnp.concatenate(
+            [geometry, type_emb, light_feat, stop[:, None].astype(geometry.dtype)], axis=-1
+        )
+        return MLP((self.hidden, self.hidden), name="mlp")(ctx)
+
+
+class SignEncoder(nn.Module):
+    """Signs (polylines and polygons): PointNet geometry + sign-type embedding."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, points: chex.Array, sign_type: chex.Array) -> chex.Array:
+        """points: [S, Q, 2]; sign_type: int [S] -> [S, H]."""
+        closed = jnp.asarray(_POLYGON_SIGN)[sign_type]
+        geometry = PointNet(self.hidden, name="pointnet")(polyline_point_features(points, closed))
+        type_emb = nn.Embed(NUM_SIGN_TYPES, self.hidden // 4, name="type_embed")(sign_type)
+        return MLP((self.hidden, self.hidden), name="mlp")(
+            jnp.concatenate([geometry, type_emb], axis=-1)
+        )
+
+
+class ViewShift(nn.Module):
+    """e0(u -> v) = W2 ReLU(W_u u0 + W_p DeltaPose + b) + b2, one instance per source type.
+
+    The first layer's source part is a per-node matmul (``project``), gathered onto the
+    edge slots by the caller; only the 4-wide pose part and the second layer run per slot.
+
+    Attributes:
+      hidden: H.
+      num_subtypes: parameter sets of the source-node part (one per agent type for agent
+        sources, 1 otherwise).
+    """
+
+    hidden: int
+    num_subtypes: int = 1
+
+    def setup(self):
+        self.node_in = per_type(nn.Dense, self.num_subtypes)(self.hidden, use_bias=False)
+        self.pose_in = nn.Dense(self.hidden)
+        self.out = nn.Dense(self.hidden)
+
+    def project(self, u0: chex.Array, subtype: chex.Array) -> chex.Array:
+        """u0: [N_src, H]; subtype: int [N_src] -> source part of the first layer [N_src, H]."""
+        return select_by_type(self.node_in(u0), jnp.minimum(subtype, self.num_subtypes - 1))
+
+    def __call__(self, src_part: chex.Array, pose: chex.Array) -> chex.Array:
+        """src_part: [N_dst, K, H] gathered ``project`` rows; pose: [N_dst, K, 4] -> e0."""
+        return self.out(nn.relu(src_part + self.pose_in(pose)))

@@ -1,0 +1,229 @@
+"""HDGT: encoders -> ViewShift -> ``num_layers`` HDGT layers -> per-type heads, for one scene.
+
+The module reads one ``SceneGraph`` without a batch axis; batches are handled by
+``jax.vmap`` over the module's apply. Ablation switches (paper Sec. 4.5-4.6):
+
+* ``frame="fixed"``: the "Fixed Reference" strategy. Every node's input is re-expressed in
+  the frame of the scene's first target agent, every DeltaPose becomes the identity (all
+  nodes share that one frame), the heads predict in that frame and the trajectories are
+  mapped back into each agent's own frame before returning, so losses and inference are
+  the same for both frames.
+* ``use_map=False``: lane and sign nodes and every edge touching them are dropped.
+* ``heterogeneous=False``: one parameter set for all node, edge and agent types (the
+  per-modality encoders stay, since their inputs differ); each destination attends over all
+  of its in-edges in one softmax.
+* ``merge_lane_edges=True``: the four lane-lane edge types form one relation.
+* ``aggregator="gcn"``: a masked mean over the real slots replaces the attention.
+"""
+
+from __future__ import annotations
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder, ViewShift
+from hdgt_jax.model.hdgt_layer import (
+    AGGREGATORS,
+    SHARED,
+    HDGTLayer,
+    Relation,
+    RelationInputs,
+    build_relations,
+    gather_sources,
+)
+from hdgt_jax.model.heads import TypedHeads
+from hdgt_jax.ops import geometry
+from hdgt_jax.types import AGENT_FEATURES, AgentType, EdgeType, SceneGraph
+
+FRAMES = ("relative", "fixed")
+NUM_AGENT_TYPES = len(AgentType)
+_IDENTITY_POSE = (0.0, 0.0, 1.0, 0.0)
+_XY = slice(AGENT_FEATURES.index("x"), AGENT_FEATURES.index("y") + 1)
+_VEL = slice(AGENT_FEATURES.index("vx"), AGENT_FEATURES.index("vy") + 1)
+_HEADING = slice(AGENT_FEATURES.index("cos_h"), AGENT_FEATURES.index("sin_h") + 1)
+
+
+def _rotate(xy: chex.Array, pose: chex.Array) -> chex.Array:
+    """Rotates ``xy [..., 2]`` by the angle whose (cos, sin) are ``pose[..., 2:4]``."""
+    c, s = pose[..., 2], pose[..., 3]
+    x, y = xy[..., 0], xy[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def apply_pose(xy: chex.Array, pose: chex.Array) -> chex.Array:
+    """Maps points of frame u into frame v, given ``pose = delta_pose(ref_u, ref_v)``."""
+    return _rotate(xy, pose) + pose[..., :2]
+
+
+def _fixed_frame_inputs(graph: SceneGraph) -> tuple[chex.Array, chex.Array, chex.Array]:
+    """History, lane points and sign points re-expressed in the first target's frame."""
+    ref = graph.agent_ref[jnp.argmax(graph.agent_is_target)]
+    agent_pose = geometry.delta_pose(graph.agent_ref, ref)[:, None]
+    hist = graph.agent_hist
+    hist = hist.at[..., _XY].set(apply_pose(hist[..., _XY], agent_pose))
+    hist = hist.at[..., _VEL].set(_rotate(hist[..., _VEL], agent_pose))
+    hist = hist.at[..., _HEADING].set(_rotate(hist[..., _HEADING], agent_pose))
+    lanes = apply_pose(graph.lane_points, geometry.delta_pose(graph.lane_ref, ref)[:, None])
+    signs = apply_pose(graph.sign_points, geometry.delta_pose(graph.sign_ref, ref)[:, None])
+    return hist, lanes, signs
+
+
+def _relation_inputs(
+    graph: SceneGraph, relation: Relation, node_masks: dict[str, chex.Array], fixed: bool
+) -> RelationInputs:
+    """Concatenates the slots of the relation's edge types.
+
+    A slot is real only if its mask is set and both end nodes are real, so dropping a node
+    (agent-drop augmentation, ``use_map``) needs only its node mask.
+    """
+    masks, poses, srcs = [], [], []
+    for part in relation.parts:
+        edge_set = graph.edges[part]
+        edge_type = EdgeType(part)
+        src_real = jnp.take(node_masks[edge_type.src], edge_set.src, axis=0)
+        masks.append(edge_set.mask & src_real & node_masks[edge_type.dst][:, None])
+        poses.append(edge_set.pose)
+        srcs.append(edge_set.src)
+    pose = jnp.concatenate(poses, axis=1)
+    if fixed:
+        # All nodes live in one frame, so every DeltaPose is the identity.
+        pose = jnp.broadcast_to(jnp.asarray(_IDENTITY_POSE, pose.dtype), pose.shape)
+    return RelationInputs(jnp.concatenate(masks, axis=1), pose, tuple(srcs))
+
+
+class HDGT(nn.Module):
+    """Heterogeneous Driving Graph Transformer for one scene.
+
+    Attributes:
+      hidden: feature width H (paper: 128).
+      num_layers: HDGT layers (paper: 3 on INTERACTION, 6 on Waymo).
+      num_heads: attention heads; ``hidden`` must be a multiple.
+      num_modes: K predicted modes.
+      num_future: F predicted steps.
+      frame: "relative" (every node in its own frame, the paper's method) or "fixed".
+      use_map: use lane and sign nodes.
+      heterogeneous: type-specific parameters (False: one shared set).
+      merge_lane_edges: one relation for the four lane-lane edge types.
+      aggregator: "attention" or "gcn".
+    """
+
+    hidden: int = 128
+    num_layers: int = 3
+    num_heads: int = 8
+    num_modes: int = 6
+    num_future: int = 30
+    frame: str = "relative"
+    use_map: bool = True
+    heterogeneous: bool = True
+    merge_lane_edges: bool = False
+    aggregator: str = "attention"
+
+    def __post_init__(self):
+        if self.frame not in FRAMES:
+            raise ValueError(f"HDGT.frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.aggregator not in AGGREGATORS:
+            raise ValueError(
+                f"HDGT.aggregator must be one of {AGGREGATORS}, got {self.aggregator!r}"
+            )
+        for name in ("hidden", "num_layers", "num_heads", "num_modes", "num_future"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"HDGT.{name} must be >= 1, got {getattr(self, name)}")
+        if self.hidden % self.num_heads or self.hidden < 4:
+            raise ValueError(
+                f"HDGT.hidden ({self.hidden}) must be >= 4 and a multiple of "
+                f"HDGT.num_heads ({self.num_heads})"
+            )
+        super().__post_init__()
+
+    @nn.compact
+    def __call__(self, graph: SceneGraph) -> tuple[chex.Array, chex.Array]:
+        """Predicts every agent slot of one scene.
+
+        Args:
+          graph: one ``SceneGraph`` without a batch axis (vmap the apply over a ``Batch``).
+
+        Returns:
+          traj: float32 [A, K, F, 2] positions in each agent's own frame, metres.
+          logits: float32 [A, K] mode logits.
+          Rows of padded agents hold finite values that mean nothing.
+        """
+        if graph.agent_mask.ndim != 1:
+            raise ValueError(
+                f"HDGT expects one scene, got agent_mask of shape {graph.agent_mask.shape}: "
+                "jax.vmap the model over the batch axis"
+            )
+        graph = jax.tree.map(jnp.asarray, graph)
+        fixed = self.frame == "fixed"
+        subtypes = NUM_AGENT_TYPES if self.heterogeneous else 1
+        relations = build_relations(self.use_map, self.heterogeneous, self.merge_lane_edges)
+
+        if fixed:
+            hist, lane_points, sign_points = _fixed_frame_inputs(graph)
+        else:
+            hist, lane_points, sign_points = graph.agent_hist, graph.lane_points, graph.sign_points
+        nodes = {
+            "agent": AgentEncoder(self.hidden, subtypes, NUM_AGENT_TYPES, name="agent_encoder")(
+                hist, graph.agent_type
+            )
+        }
+        node_masks = {"agent": graph.agent_mask}
+        if self.use_map:
+            nodes["lane"] = LaneEncoder(self.hidden, name="lane_encoder")(
+                lane_points, graph.lane_type, graph.lane_light, graph.lane_stop
+            )
+            nodes["sign"] = SignEncoder(self.hidden, name="sign_encoder")(
+                sign_points, graph.sign_type
+            )
+            node_masks["lane"] = graph.lane_mask
+            node_masks["sign"] = graph.sign_mask
+        inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
+        edges = self._view_shift(nodes, graph.agent_type, relations, inputs, subtypes)
+
+        for i in range(self.num_layers):
+            nodes, edges = HDGTLayer(
+                self.hidden,
+                self.num_heads,
+                self.aggregator,
+                relations,
+                self.heterogeneous,
+                last=i == self.num_layers - 1,
+                name=f"layer_{i}",
+            )(nodes, edges, inputs)
+
+        agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
+        traj, logits = TypedHeads(
+            self.hidden, self.num_modes, self.num_future, subtypes, name="heads"
+        )(agent, graph.agent_type)
+        if fixed:
+            ref = graph.agent_ref[jnp.argmax(graph.agent_is_target)]
+            traj = apply_pose(traj, geometry.delta_pose(ref, graph.agent_ref)[:, None, None])
+        return traj, logits
+
+    def _view_shift(
+        self,
+        nodes: dict[str, chex.Array],
+        agent_type: chex.Array,
+        relations: tuple[Relation, ...],
+        inputs: dict[str, RelationInputs],
+        subtypes: int,
+    ) -> dict[str, chex.Array]:
+        """Initial edge features e0 of every relation: relation name -> [N_dst, K, H]."""
+        group = (lambda s: s) if self.heterogeneous else (lambda s: SHARED)
+        units = {}
+        for s in nodes:
+            if group(s) not in units:
+                n_sub = subtypes if s == "agent" else 1
+                units[group(s)] = ViewShift(self.hidden, n_sub, name=f"view_shift_{group(s)}")
+        sub = {"agent": agent_type}
+        projected = {
+            s: units[group(s)].project(x, sub.get(s, jnp.zeros(x.shape[:1], jnp.int32)))
+            for s, x in nodes.items()
+        }
+        edges = {}
+        for r in relations:
+            (unit_name,) = {group(s) for s in r.sources}
+            src_part = gather_sources(projected, r, inputs[r.name].src)
+            edges[r.name] = units[unit_name](src_part, inputs[r.name].pose)
+        return edges

@@ -1,0 +1,256 @@
+"""HDGT model properties: shapes for every ablation switch, jit == no jit, rigid-transform
+invariance, permutation equivariance, padding invariance, and no gradient into padding.
+
+Parameters are random (``graph_factory.random_params``): the properties must hold for any
+parameters, and skipping the initialiser saves compile time. Jitted functions are cached per
+model so that hypothesis examples with fixed shapes reuse one compilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hdgt_jax.losses import winner_take_all_loss
+from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
+from hdgt_jax.types import EDGE_TYPES, AgentType, collate
+from tests import graph_factory as gf
+
+SIZES = gf.Sizes()
+BASE = dict(hidden=16, num_layers=2, num_heads=2, num_modes=3, num_future=SIZES.future)
+SWITCHES = {
+    "default": {},
+    "fixed_frame": {"frame": "fixed"},
+    "no_map": {"use_map": False},
+    "homogeneous": {"heterogeneous": False},
+    "merged_lane_edges": {"merge_lane_edges": True},
+    "gcn": {"aggregator": "gcn"},
+}
+
+
+@functools.cache
+def model_and_params(switch: str) -> tuple[HDGT, dict]:
+    model = HDGT(**BASE, **SWITCHES[switch])
+    return model, gf.random_params(model, gf.random_graph(0, SIZES), seed=1)
+
+
+@functools.cache
+def jitted_apply(switch: str):
+    return jax.jit(model_and_params(switch)[0].apply)
+
+
+def run(switch: str, graph) -> tuple[np.ndarray, np.ndarray]:
+    traj, logits = jitted_apply(switch)(model_and_params(switch)[1], graph)
+    return np.asarray(traj), np.asarray(logits)
+
+
+def assert_close(got, expected, rtol):
+    """Relative tolerance against the output scale (outputs cross zero)."""
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(got, expected, rtol=rtol, atol=rtol * scale)
+
+
+@pytest.mark.parametrize("switch", list(SWITCHES))
+def test_output_shapes_and_finite(switch):
+    traj, logits = run(switch, gf.random_graph(0, SIZES))
+    a, k, f = SIZES.max_agents, BASE["num_modes"], BASE["num_future"]
+    chex.assert_shape(traj, (a, k, f, 2))
+    chex.assert_shape(logits, (a, k))
+    chex.assert_type([traj, logits], jnp.float32)
+    chex.assert_tree_all_finite((traj, logits))
+
+
+def test_switches_change_the_parameter_tree():
+    def tree(switch):
+        return model_and_params(switch)[1]["params"]
+
+    default = tree("default")
+    assert {f"rel_{e}" for e in ("agent2agent", "lane_next", "sign2agent")} <= set(
+        default["layer_0"]
+    )
+    # The last layer updates agents only: no lane/sign node update, no edge update.
+    assert set(default["layer_1"]) == {
+        "norm_agent",
+        "node_agent",
+        "rel_agent2agent",
+        "rel_lane2agent",
+        "rel_sign2agent",
+    }
+    assert "edge_out" not in default["layer_1"]["rel_agent2agent"]
+    no_map = tree("no_map")
+    assert "lane_encoder" not in no_map and "sign_encoder" not in no_map
+    assert set(no_map["layer_0"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
+    merged = tree("merged_lane_edges")["layer_0"]
+    assert "rel_lane2lane" in merged and "rel_lane_next" not in merged
+    homogeneous = tree("homogeneous")
+    assert set(homogeneous["layer_0"]) == {"norm_shared", "node_shared", "rel_shared"}
+    assert homogeneous["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == 1
+    assert default["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == len(AgentType)
+    assert "query" not in tree("gcn")["layer_0"]["rel_agent2agent"]
+
+
+def test_jit_matches_no_jit():
+    # Op-by-op execution compiles every distinct (op, shape) once; equal node counts and slot
+    # counts let the relations share those compilations and keep this test short.
+    sizes = gf.Sizes(
+        agents=3,
+        max_agents=4,
+        lanes=3,
+        max_lanes=4,
+        signs=2,
+        max_signs=4,
+        lane_points=4,
+        sign_points=4,
+        history=4,
+        future=4,
+        slots={e: 2 for e in EDGE_TYPES},
+    )
+    model = HDGT(hidden=8, num_layers=2, num_heads=2, num_modes=2, num_future=sizes.future)
+    graph = gf.random_graph(3, sizes)
+    params = gf.random_params(model, graph, seed=2)
+    eager = model.apply(params, graph)
+    jitted = jax.jit(model.apply)(params, graph)
+    for e, j in zip(eager, jitted, strict=True):
+        np.testing.assert_allclose(np.asarray(j), np.asarray(e), rtol=1e-5, atol=1e-5)
+
+
+@settings(max_examples=4, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    rotation=st.floats(-np.pi, np.pi),
+    tx=st.floats(-300, 300),
+    ty=st.floats(-300, 300),
+    switch=st.sampled_from(["default", "fixed_frame"]),
+)
+def test_rigid_transform_leaves_agent_frame_outputs_unchanged(seed, rotation, tx, ty, switch):
+    scene = gf.random_scene(seed, SIZES)
+    graph = gf.to_graph(scene)
+    moved = gf.to_graph(gf.transform_scene(scene, rotation, (tx, ty)))
+    for name, es in graph.edges.items():  # DeltaPose is invariant (float64 preprocessing)
+        np.testing.assert_allclose(moved.edges[name].pose, es.pose, atol=1e-4, err_msg=name)
+    real = graph.agent_mask
+    traj, logits = run(switch, graph)
+    traj_m, logits_m = run(switch, moved)
+    assert_close(traj_m[real], traj[real], 1e-4)
+    assert_close(logits_m[real], logits[real], 1e-4)
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_permuting_nodes_and_slots_permutes_outputs(seed):
+    graph = gf.random_graph(seed, SIZES)
+    rng = np.random.default_rng(seed)
+    perms = {
+        "agent": rng.permutation(SIZES.max_agents),
+        "lane": rng.permutation(SIZES.max_lanes),
+        "sign": rng.permutation(SIZES.max_signs),
+    }
+    permuted = gf.permute_graph(graph, perms, slot_seed=seed)
+    traj, logits = run("default", graph)
+    traj_p, logits_p = run("default", permuted)
+    real = permuted.agent_mask
+    assert_close(traj_p[real], traj[perms["agent"]][real], 1e-5)
+    assert_close(logits_p[real], logits[perms["agent"]][real], 1e-5)
+
+
+@pytest.mark.parametrize("switch", ["default", "homogeneous"])
+def test_padding_changes_no_real_output(switch):
+    graph = gf.random_graph(5, SIZES)
+    padded = gf.pad_graph(graph, agents=2, lanes=3, signs=2, slots=2, seed=6)
+    traj, logits = run(switch, graph)
+    traj_p, logits_p = run(switch, padded)
+    real = graph.agent_mask
+    a = SIZES.max_agents
+    np.testing.assert_allclose(traj_p[:a][real], traj[real], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(logits_p[:a][real], logits[real], rtol=1e-5, atol=1e-5)
+
+
+def test_use_map_false_ignores_map_inputs():
+    graph = gf.random_graph(8, SIZES)
+    other = gf.random_graph(9, SIZES)
+    swapped = graph.replace(
+        lane_points=other.lane_points, sign_points=other.sign_points, lane_light=other.lane_light
+    )
+    swapped = swapped.replace(
+        edges={**graph.edges, **{k: v for k, v in other.edges.items() if k != "agent2agent"}}
+    )
+    for got, expected in zip(run("no_map", swapped), run("no_map", graph), strict=True):
+        np.testing.assert_array_equal(got, expected)
+    # ... while the full model does read them.
+    assert not np.allclose(run("default", swapped)[0], run("default", graph)[0])
+
+
+def test_gradients_finite_and_zero_for_padding_only_parameters():
+    sizes = gf.Sizes(signs=0)  # every sign row is padding
+    scene = gf.random_scene(11, sizes)
+    # Real agents are vehicles and pedestrians; cyclist/OTHER appear on padded rows only.
+    types = scene.agent_type % 2
+    types[~scene.agent_mask] = np.resize(
+        [AgentType.CYCLIST, AgentType.OTHER], (~scene.agent_mask).sum()
+    )
+    graph = gf.to_graph(dataclasses.replace(scene, agent_type=types.astype(np.int32)))
+    model, _ = model_and_params("default")
+    params = gf.random_params(model, graph, seed=4)
+
+    def loss(p):
+        traj, logits = model.apply(p, graph)
+        return winner_take_all_loss(
+            traj, logits, graph.agent_future, graph.agent_future_mask, graph.agent_is_target
+        )["loss"]
+
+    grads = jax.jit(jax.grad(loss))(params)["params"]
+    chex.assert_tree_all_finite(grads)
+
+    def all_zero(tree):
+        return all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(tree))
+
+    assert not all_zero(grads["lane_encoder"])
+    assert all_zero(grads["sign_encoder"])
+    assert all_zero(grads["view_shift_sign"])
+    for layer in ("layer_0", "layer_1"):
+        assert all_zero(grads[layer]["rel_sign2agent"])
+    assert all_zero(grads["layer_0"]["rel_agent2sign"])
+    assert all_zero(grads["layer_0"]["node_sign"])
+    # Per-type parameter sets of types that only padded agents have.
+    unused = slice(int(AgentType.CYCLIST), None)
+    assert all_zero(jax.tree.map(lambda x: x[unused], grads["agent_encoder"]["history_cnn"]))
+    assert all_zero(jax.tree.map(lambda x: x[unused], grads["heads"]))
+    assert all_zero(grads["agent_encoder"]["type_embed"]["embedding"][unused])
+    assert not all_zero(jax.tree.map(lambda x: x[: unused.start], grads["heads"]))
+
+
+@pytest.mark.parametrize("aggregator", ["attention", "gcn"])
+def test_destination_without_real_slot_aggregates_zeros(aggregator):
+    n, k, h = 4, 3, 8
+    rng = np.random.default_rng(0)
+    mask = np.array([[True, False, True], [False] * 3, [True] * 3, [False] * 3])
+    inputs = RelationInputs(mask=mask, pose=rng.normal(size=(n, k, 4)).astype(np.float32), src=())
+    block = RelationBlock(h, 2, aggregator, update_edges=False)
+    v = rng.normal(size=(n, h)).astype(np.float32)
+    e = rng.normal(size=(n, k, h)).astype(np.float32)
+    params = gf.random_params(block, v, e, inputs, None)
+    agg, edge = jax.jit(block.apply)(params, v, e, inputs, None)
+    assert edge is None
+    assert np.all(np.asarray(agg)[~mask.any(1)] == 0.0)
+    assert np.all(np.abs(np.asarray(agg)[mask.any(1)]).sum(-1) > 0)
+
+
+def test_invalid_switch_values_raise():
+    with pytest.raises(ValueError, match="frame"):
+        HDGT(frame="global")
+    with pytest.raises(ValueError, match="aggregator"):
+        HDGT(aggregator="max")
+    with pytest.raises(ValueError, match="num_heads"):
+        HDGT(hidden=30, num_heads=4)
+    with pytest.raises(ValueError, match="one scene"):
+        model, params = model_and_params("default")
+        model.apply(params, collate([gf.random_graph(0, SIZES)] * 2))
