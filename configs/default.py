@@ -19,6 +19,8 @@ def get_config() -> ml_collections.ConfigDict:
     config.data = ml_collections.ConfigDict()
     config.data.dataset = "synthetic"  # or a file-based dataset (needs data_dir)
     config.data.preset = "interaction"  # synthetic generator preset: "interaction" | "waymo"
+    # Fields of the generator's SyntheticConfig that replace the preset's values.
+    config.data.synthetic = ml_collections.ConfigDict(dict(max_agents=16, max_targets=4))
     config.data.data_dir = ""  # root of the dataset files (file-based datasets only)
     config.data.cache_dir = ""  # preprocessed graphs; "" = WORKDIR/cache
     config.data.num_train_scenes = 1024

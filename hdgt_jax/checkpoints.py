@@ -16,7 +16,6 @@ import math
 import os
 from typing import Any
 
-import jax
 import orbax.checkpoint as ocp
 
 PERIODIC = "periodic"
@@ -136,8 +135,3 @@ class Checkpoints:
 
 def _save_args(state: Any, extra: dict[str, Any]) -> ocp.args.Composite:
     return ocp.args.Composite(state=ocp.args.StandardSave(state), extra=ocp.args.JsonSave(extra))
-
-
-def abstract_like(tree: Any) -> Any:
-    """Shape/dtype/sharding structs of a pytree of arrays: the restore target for ``tree``."""
-    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)

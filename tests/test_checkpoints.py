@@ -4,10 +4,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
 import pytest
 from flax.training import train_state
 
-from hdgt_jax.checkpoints import Checkpoints, abstract_like
+from hdgt_jax.checkpoints import Checkpoints
+
+
+def abstract_like(tree):
+    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
 
 
 def _state(value: float) -> train_state.TrainState:

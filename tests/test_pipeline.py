@@ -241,3 +241,22 @@ def test_synthetic_source_checks_its_arguments():
         pipeline.load_scenes("synthetic", "train", num_scenes=2, preset="argo")
     with pytest.raises(ValueError, match="data.num_train_scenes must be >= 1"):
         pipeline.load_scenes("synthetic", "train", num_scenes=0, preset="interaction")
+    with pytest.raises(ValueError, match="data.synthetic.max_lanes: not a SyntheticConfig field"):
+        pipeline.load_scenes(
+            "synthetic",
+            "train",
+            num_scenes=2,
+            preset="interaction",
+            synthetic_overrides={"max_lanes": 3},
+        )
+    source = pipeline.load_scenes(
+        "synthetic",
+        "val",
+        num_scenes=2,
+        preset="interaction",
+        synthetic_overrides={"max_agents": 5, "max_targets": 1},
+    )
+    assert (len(source), source.num_history, source.num_future, source.dt) == (2, 10, 30, 0.1)
+    scene = source[1]
+    assert scene.agents.num <= 5 and scene.agents.is_target.sum() == 1
+    assert source.describe()["generator"]["max_agents"] == 5

@@ -60,12 +60,16 @@ class SceneSource(Protocol):
 @dataclasses.dataclass(frozen=True)
 class SyntheticSource:
     """Procedurally generated scenes (``hdgt_jax.data.synthetic``); scene i is a pure function
-    of (split, seed, i), so nothing is stored and every split is reproducible."""
+    of (split, seed, i), so nothing is stored and every split is reproducible.
+
+    ``overrides`` replaces fields of the preset's ``SyntheticConfig`` (e.g. ``max_agents``).
+    """
 
     split: str
     num_scenes: int
     seed: int
     preset: str
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         if self.num_scenes < 1:
@@ -80,7 +84,13 @@ class SyntheticSource:
             raise ValueError(
                 f"data.preset: unknown synthetic preset {self.preset!r}; known: {sorted(presets)}"
             )
-        return presets[self.preset]
+        known = {f.name for f in dataclasses.fields(synthetic.SyntheticConfig)}
+        unknown = sorted(set(self.overrides) - known)
+        if unknown:
+            raise ValueError(
+                f"data.synthetic.{unknown[0]}: not a SyntheticConfig field; known: {sorted(known)}"
+            )
+        return dataclasses.replace(presets[self.preset], **self.overrides)
 
     @property
     def dt(self) -> float:
@@ -129,6 +139,7 @@ def load_scenes(
     num_scenes: int = 0,
     preset: str = "",
     seed: int = 0,
+    synthetic_overrides: Mapping[str, Any] | None = None,
 ) -> SceneSource:
     """Returns the scene source of ``split`` of ``dataset``.
 
@@ -140,9 +151,16 @@ def load_scenes(
       num_scenes: how many scenes (synthetic: required; file-based: <= 0 for all).
       preset: synthetic generator preset ("interaction" or "waymo").
       seed: synthetic generator seed.
+      synthetic_overrides: ``SyntheticConfig`` fields replacing the preset's values.
     """
     if dataset == "synthetic":
-        return SyntheticSource(split=split, num_scenes=num_scenes, seed=seed, preset=preset)
+        return SyntheticSource(
+            split=split,
+            num_scenes=num_scenes,
+            seed=seed,
+            preset=preset,
+            overrides=dict(synthetic_overrides or {}),
+        )
     check_data_dir(data_dir, dataset)
     if dataset not in DATASETS:
         known = ["synthetic", *sorted(DATASETS)]

@@ -1,0 +1,35 @@
+r"""Evaluates a trained run: ``python evaluate.py --workdir DIR [--checkpoint latest|best|STEP]
+[--split val] [--config configs/X.py]``.
+
+Without ``--config`` the configuration saved in ``DIR/config.json`` is used. Prints a metrics
+table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (predictions).
+"""
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from hdgt_jax import experiment
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
+_SPLIT = flags.DEFINE_enum("split", "val", ["train", "val", "test"], "Split to evaluate.")
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Configuration file (default: the run's config.json).", lock_config=True
+)
+flags.mark_flags_as_required(["workdir"])
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+    if not flags.FLAGS["verbosity"].present:
+        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
+        logging.set_verbosity(logging.WARNING)
+    config = _CONFIG.value
+    if config is None:
+        config = experiment.load_run_config(_WORKDIR.value)
+    experiment.evaluate(config, _WORKDIR.value, checkpoint=_CHECKPOINT.value, split=_SPLIT.value)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,725 @@
+"""Training and evaluation runs: a config and a workdir in, checkpoints, logs and plots out.
+
+This is the one place that reads the config; everything below it takes plain arguments.
+Workdir layout (see the README)::
+
+  config.json  metrics.jsonl  tensorboard/  plots/  checkpoints/{periodic,best}/  cache/  eval/
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import time
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import tqdm
+
+from hdgt_jax import metrics as metrics_lib
+from hdgt_jax import training, viz
+from hdgt_jax.checkpoints import Checkpoints
+from hdgt_jax.data import pipeline
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.inference import make_predict_fn
+from hdgt_jax.logging_utils import MetricWriter, plot_curves
+from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.types import AgentType, Batch
+
+# Fields a resumed run may change: they decide neither the state's shapes nor the data a step
+# sees. ``num_steps`` / ``num_epochs`` extend (or shorten) the run and rescale the learning-rate
+# schedule from the resumed step on.
+RESUMABLE_FIELDS = (
+    "data.cache_dir",
+    "data.data_dir",
+    "data.num_val_scenes",
+    "data.num_test_scenes",
+    "train.num_steps",
+    "train.num_epochs",
+    "train.eval_batch_size",
+    "train.log_every",
+    "train.eval_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "train.num_eval_plot_scenes",
+    "train.prefetch",
+    "train.debug_nan_at_step",
+)
+CONFIG_FILE = "config.json"
+BEST_METRIC = "minFDE"
+
+
+# ----------------------------------------------------------------------------------------
+# Config -> plain arguments
+# ----------------------------------------------------------------------------------------
+
+
+def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: int) -> GraphConfig:
+    """The ``GraphConfig`` of the config's data section (steps come from the dataset)."""
+    buffers = {int(AgentType[name.upper()]): float(v) for name, v in data.radius_buffer_m.items()}
+    return GraphConfig(
+        max_agents=data.max_agents,
+        max_lanes=data.max_lanes,
+        max_signs=data.max_signs,
+        lane_points=data.lane_points,
+        sign_points=data.sign_points,
+        lane_split_m=data.lane_split_m,
+        num_history=num_history,
+        num_future=num_future,
+        max_in_edges={name: int(v) for name, v in data.max_in_edges.items()},
+        radius_buffer_m=buffers,
+    )
+
+
+def make_model(model: ml_collections.ConfigDict, num_future: int) -> HDGT:
+    return HDGT(**model.to_dict(), num_future=num_future)
+
+
+def scene_source(config: ml_collections.ConfigDict, split: str) -> pipeline.SceneSource:
+    data = config.data
+    return pipeline.load_scenes(
+        data.dataset,
+        split,
+        data_dir=data.data_dir,
+        num_scenes=data.get(f"num_{split}_scenes", 0),
+        preset=data.preset,
+        seed=config.seed,
+        synthetic_overrides=data.synthetic.to_dict(),
+    )
+
+
+def load_split(
+    config: ml_collections.ConfigDict, workdir: str, split: str, *, progress: bool = True
+) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
+    """The scene source and the preprocessed (cached) graphs of a split."""
+    source = scene_source(config, split)
+    cfg = graph_config(config.data, source.num_history, source.num_future)
+    cache_dir = config.data.cache_dir or os.path.join(workdir, "cache")
+    cached = pipeline.preprocess(
+        source, cfg, cache_dir, split=split, shard_size=config.data.shard_size, progress=progress
+    )
+    return source, cached
+
+
+# ----------------------------------------------------------------------------------------
+# The run's config file
+# ----------------------------------------------------------------------------------------
+
+
+def load_run_config(workdir: str) -> ml_collections.ConfigDict:
+    """The configuration a run saved in ``workdir/config.json``."""
+    path = os.path.join(workdir, CONFIG_FILE)
+    if not os.path.exists(path):
+        raise ValueError(f"{path} does not exist: is {workdir!r} the workdir of a training run?")
+    with open(path) as f:
+        return ml_collections.ConfigDict(json.load(f))
+
+
+def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """Flattened fields whose values differ, as ``"field: old -> new"`` (missing = <unset>)."""
+    old_flat, new_flat = _flatten_config(old), _flatten_config(new)
+    out = []
+    for key in sorted(set(old_flat) | set(new_flat)):
+        a, b = old_flat.get(key, "<unset>"), new_flat.get(key, "<unset>")
+        if a != b:
+            out.append(f"{key}: {a!r} -> {b!r}")
+    return out
+
+
+def _flatten_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flatten_config(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def check_resume_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Refuses to resume a run whose saved config differs in a field outside
+    ``RESUMABLE_FIELDS``; the error names every such field with both values."""
+    saved = load_run_config(workdir).to_dict()
+    blocking = [
+        d
+        for d in config_differences(saved, config.to_dict())
+        if d.split(":", 1)[0] not in RESUMABLE_FIELDS
+    ]
+    if blocking:
+        raise ValueError(
+            f"cannot resume the run in {workdir!r}: its {CONFIG_FILE} differs from the given "
+            f"config in {len(blocking)} field(s) that fix the model, the data or the "
+            f"optimisation: {'; '.join(blocking)}. Resume with the original values or use a "
+            f"new workdir (fields that may change: {', '.join(RESUMABLE_FIELDS)})"
+        )
+
+
+def _write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+        json.dump(config.to_dict(), f, indent=2, sort_keys=True)
+
+
+# ----------------------------------------------------------------------------------------
+# Training
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class _Schedule:
+    """Step counts of a run, from the config and the training split size."""
+
+    steps_per_epoch: int
+    total_steps: int
+    warmup_steps: int
+
+    @classmethod
+    def of(
+        cls, train: ml_collections.ConfigDict, optim: ml_collections.ConfigDict, num_scenes: int
+    ) -> _Schedule:
+        per_epoch = pipeline.steps_per_epoch(num_scenes, train.batch_size)
+        total = train.num_steps if train.num_steps > 0 else int(train.num_epochs * per_epoch)
+        if total < 1:
+            raise ValueError(
+                f"train.num_steps ({train.num_steps}) / train.num_epochs ({train.num_epochs}) "
+                "give no training step"
+            )
+        return cls(per_epoch, total, int(round(optim.warmup_epochs * per_epoch)))
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
+    """Trains (or resumes) the run in ``workdir``; evaluates on val periodically.
+
+    Writes ``config.json``, ``metrics.jsonl``, TensorBoard events, plots and checkpoints
+    (layout in the module docstring). Re-running on the same workdir resumes from the latest
+    checkpoint; a resumed run ends with the same parameters as an uninterrupted one.
+
+    Returns:
+      The final train state.
+
+    Raises:
+      ValueError: on a config that cannot resume the workdir's run, or invalid settings.
+      FloatingPointError: when a training loss or gradient turns non-finite; the state is not
+        checkpointed and the last good checkpoint stays the latest.
+    """
+    workdir = os.path.abspath(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    chief = jax.process_index() == 0
+    ckpts = Checkpoints(
+        os.path.join(workdir, "checkpoints"),
+        keep=config.train.keep_checkpoints,
+        best_metric=BEST_METRIC,
+    )
+    resuming = ckpts.latest_step() is not None
+    if resuming:
+        check_resume_config(workdir, config)
+    mesh = pipeline.make_mesh()
+    _check_batch_sizes(config.train, mesh)
+
+    train_source, train_split = load_split(config, workdir, "train", progress=chief)
+    _, val_split = load_split(config, workdir, "val", progress=chief)
+    sched = _Schedule.of(config.train, config.optim, len(train_split))
+    model = make_model(config.model, train_source.num_future)
+    tx, _ = training.make_optimizer(
+        config.optim.learning_rate,
+        config.optim.weight_decay,
+        sched.warmup_steps,
+        sched.total_steps,
+        clip_norm=config.optim.clip_norm,
+    )
+    init_rng, train_rng = jax.random.split(jax.random.key(config.seed))
+    sample = train_split.batch(np.arange(min(len(train_split), config.train.batch_size)))
+    start_step = 0
+    if resuming:
+        abstract = _abstract_state(model, sample, tx, mesh)
+        state, extra, start_step = ckpts.restore("latest", abstract)
+        train_rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"], jnp.uint32))
+        print(
+            f"resumed from {ckpts.directory} at step {start_step} "
+            f"(epoch {extra['epoch']}, batch {extra['index_in_epoch']})"
+        )
+    else:
+        state = training.create_train_state(init_rng, model, sample, tx)
+        state = pipeline.replicate(state, mesh)
+    if chief:
+        _write_config(workdir, config)
+
+    train_step = training.make_train_step(
+        agent_drop_rate=config.train.agent_drop_rate,
+        cls_weight=config.train.cls_weight,
+        miss_threshold_m=config.train.miss_threshold_m,
+    )
+    eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
+    predict = make_predict_fn(model)
+    baseline = constant_velocity_metrics(
+        val_split,
+        train_source.dt,
+        config.train.eval_batch_size,
+        miss_threshold_m=config.train.miss_threshold_m,
+    )
+    print("constant-velocity baseline on val: " + _format_overall(baseline))
+    writer = MetricWriter(workdir, start_step=start_step, enabled=chief)
+    if start_step == 0:
+        writer.write(0, {"baseline": {"val": _without_empty_groups(baseline)}})
+    loop = _Loop(
+        config=config,
+        workdir=workdir,
+        chief=chief,
+        mesh=mesh,
+        ckpts=ckpts,
+        writer=writer,
+        sched=sched,
+        train_rng=train_rng,
+        eval_step=eval_step,
+        predict=predict,
+        val_split=val_split,
+        baseline=baseline,
+    )
+    try:
+        state = loop.run(state, train_step, train_split, start_step)
+    finally:
+        ckpts.wait()
+        ckpts.close()
+        writer.close()
+    return state
+
+
+def _abstract_state(model: HDGT, sample: Batch, tx: Any, mesh: jax.sharding.Mesh) -> Any:
+    """Shapes, dtypes and (replicated) shardings of the train state: the restore target.
+    Traced only, never compiled or run."""
+    shapes = jax.eval_shape(
+        lambda: training.create_train_state(jax.random.key(0), model, sample, tx)
+    )
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), shapes
+    )
+
+
+def _check_batch_sizes(train: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
+    devices = mesh.devices.size
+    for name in ("batch_size", "eval_batch_size"):
+        value = train[name]
+        if value < 1 or value % devices:
+            raise ValueError(
+                f"train.{name}={value} must be a positive multiple of the "
+                f"{devices} devices of the data mesh"
+            )
+
+
+@dataclasses.dataclass
+class _Loop:
+    """The training loop's collaborators (built once by ``train_and_evaluate``)."""
+
+    config: ml_collections.ConfigDict
+    workdir: str
+    chief: bool
+    mesh: jax.sharding.Mesh
+    ckpts: Checkpoints
+    writer: MetricWriter
+    sched: _Schedule
+    train_rng: jax.Array
+    eval_step: Any
+    predict: Any
+    val_split: pipeline.CachedSplit
+    baseline: dict[str, float]
+
+    def run(
+        self, state: Any, train_step: Any, train_split: pipeline.CachedSplit, start_step: int
+    ) -> Any:
+        train = self.config.train
+        total = self.sched.total_steps
+        batches = pipeline.train_batches(
+            train_split,
+            train.batch_size,
+            seed=self.config.seed,
+            start_step=start_step,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+        )
+        unchecked: list[tuple[int, Any]] = []  # device metrics not yet checked on the host
+        window = _Window()  # host metrics since the last log row
+        tic, timed_steps = time.perf_counter(), 0
+        bar = tqdm.tqdm(
+            total=total,
+            initial=start_step,
+            desc="train",
+            disable=not self.chief,
+            dynamic_ncols=True,
+        )
+        transform = lambda item: (item[0], self._to_device(item[0], item[1]))
+        with pipeline.Prefetcher(batches, size=train.prefetch, transform=transform) as feed:
+            step = start_step
+            for batch_step, batch in feed:
+                if batch_step >= total:
+                    break
+                state, step_metrics = train_step(state, batch, self.train_rng)
+                step = batch_step + 1  # the state now holds `step` updates
+                unchecked.append((step, step_metrics))
+                timed_steps += 1
+                if step == start_step + 1:
+                    # Leave the compilation out of scenes/s.
+                    jax.block_until_ready(step_metrics["loss"])
+                    tic, timed_steps = time.perf_counter(), 0
+                bar.update(1)
+                log = step % train.log_every == 0 or step == total
+                evaluate = step % train.eval_every == 0 or step == total
+                save = step % train.checkpoint_every == 0 or step == total
+                if not (log or evaluate or save):
+                    continue
+                for values, acc in self._check_finite(unchecked):
+                    window.add(values, acc)
+                unchecked = []
+                row: dict[str, Any] = {}
+                if log:
+                    elapsed = time.perf_counter() - tic
+                    row["train"] = window.summary()
+                    row["train"]["scenes_per_s"] = (
+                        timed_steps * train.batch_size / max(elapsed, 1e-9)
+                    )
+                    bar.set_postfix(
+                        loss=f"{row['train']['loss']:.3f}",
+                        lr=f"{row['train']['lr']:.2e}",
+                        scenes_s=f"{row['train']['scenes_per_s']:.1f}",
+                    )
+                    window = _Window()
+                val = None
+                if evaluate:
+                    val = self._evaluate(state, step)
+                    row["val"] = val
+                    bar.write(f"step {step}: val " + _format_overall(val))
+                if row:
+                    self.writer.write(step, _without_empty_groups(row))
+                if save:
+                    self._save(state, step, val)
+                if evaluate and self.chief:
+                    plot_curves(
+                        self.writer.rows,
+                        os.path.join(self.workdir, "plots", "curves.png"),
+                        baseline=_curve_baseline(self.baseline),
+                    )
+                if log or evaluate or save:  # exclude evaluation and saving from scenes/s
+                    tic, timed_steps = time.perf_counter(), 0
+        bar.close()
+        return state
+
+    def _to_device(self, step: int, batch: Batch) -> Batch:
+        if step == self.config.train.debug_nan_at_step:
+            batch = poison_batch(batch)
+        return pipeline.shard_batch(batch, self.mesh)
+
+    def _check_finite(self, unchecked: list[tuple[int, Any]]) -> list[tuple[dict, dict]]:
+        """Host copies of step metrics as (scalars, accumulators); FloatingPointError on the
+        first step with a non-finite scalar (loss parts, gradient norm)."""
+        host = []
+        for step, m in jax.device_get(unchecked):
+            values = _to_floats({k: v for k, v in m.items() if k != "accumulators"})
+            host.append((step, values, m["accumulators"]))
+        for step, values, _ in host:
+            bad = {k: v for k, v in values.items() if not math.isfinite(v)}
+            if bad:
+                latest = self.ckpts.latest_step()
+                where = (
+                    f"the last good checkpoint is step {latest} in {self.ckpts.directory}"
+                    if latest is not None
+                    else "no checkpoint had been written yet"
+                )
+                raise FloatingPointError(
+                    f"non-finite training metrics at step {step}: "
+                    + ", ".join(f"{k}={v}" for k, v in sorted(bad.items()))
+                    + f". Training stopped without saving this state; {where}."
+                )
+        return [(values, acc) for _, values, acc in host]
+
+    def _evaluate(self, state: Any, step: int) -> dict[str, Any]:
+        train = self.config.train
+        result = evaluate_metrics(
+            self.eval_step,
+            state.params,
+            self.val_split,
+            train.eval_batch_size,
+            self.mesh,
+            desc=f"val @ {step}",
+            progress=self.chief,
+        )
+        if self.chief and train.num_eval_plot_scenes > 0:
+            self._plot_predictions(state.params, step)
+        return result
+
+    def _plot_predictions(self, params: Any, step: int) -> None:
+        num = min(self.config.train.num_eval_plot_scenes, len(self.val_split))
+        size = self.config.train.eval_batch_size
+        indices = np.concatenate([np.arange(num), np.full(max(size - num, 0), -1)])[:size]
+        host = self.val_split.batch(indices)
+        pred = jax.device_get(self.predict(params, pipeline.shard_batch(host, self.mesh)))
+        os.makedirs(os.path.join(self.workdir, "plots"), exist_ok=True)
+        for i in range(num):
+            scene = jax.tree.map(lambda x, i=i: x[i], host)
+            scene_id = self.val_split.scene_ids[i]
+            path = os.path.join(self.workdir, "plots", f"pred_{step}_{_safe(scene_id)}.png")
+            viz.save_graph_plot(
+                path,
+                scene,
+                trajectories=np.asarray(pred.trajectories[i]),
+                probabilities=np.asarray(pred.probabilities[i]),
+                title=f"{scene_id} (val) at step {step}",
+            )
+
+    def _save(self, state: Any, step: int, val: dict[str, Any] | None) -> None:
+        epoch, index = divmod(step, self.sched.steps_per_epoch)
+        extra = {
+            "step": step,
+            "epoch": epoch,
+            "index_in_epoch": index,
+            "rng": np.asarray(jax.random.key_data(self.train_rng)).tolist(),
+            "val": val,
+        }
+        if step not in self.ckpts.periodic.all_steps():
+            self.ckpts.save(step, state, extra)
+        if val is not None:
+            self.ckpts.save_if_best(step, state, extra, val["overall"])
+
+
+def poison_batch(batch: Batch) -> Batch:
+    """The batch with NaN agent histories: the debug switch that exercises the NaN stop."""
+    return batch.replace(agent_hist=np.full_like(batch.agent_hist, np.nan))
+
+
+# ----------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------
+
+
+def evaluate_metrics(
+    eval_step: Any,
+    params: Any,
+    split: pipeline.CachedSplit,
+    batch_size: int,
+    mesh: jax.sharding.Mesh,
+    *,
+    desc: str = "eval",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Metrics of ``params`` over a whole split: ``{"overall": {...}, "<type>": {...}}``."""
+    accumulated = None
+    for batch in _device_batches(split, batch_size, mesh, desc=desc, progress=progress):
+        acc = eval_step(params, batch)
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+    return finalize(accumulated)
+
+
+def _device_batches(split, batch_size, mesh, *, desc, progress) -> Iterable[Batch]:
+    host = pipeline.eval_batches(
+        split, batch_size, process_index=jax.process_index(), process_count=jax.process_count()
+    )
+    num = pipeline.steps_per_epoch(len(split), batch_size)
+    with pipeline.Prefetcher(host, transform=lambda b: pipeline.shard_batch(b, mesh)) as feed:
+        yield from tqdm.tqdm(feed, total=num, desc=desc, leave=False, disable=not progress)
+
+
+def constant_velocity_metrics(
+    split: pipeline.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
+) -> dict[str, Any]:
+    """The constant-velocity baseline: every target keeps its last observed velocity.
+
+    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``; it is
+    scored as a single mode with probability 1 by the same metric code as the model.
+    """
+    accumulated = None
+    for batch in pipeline.eval_batches(split, batch_size):
+        vel = batch.agent_hist[..., -1, 2:4]  # [B, A, 2] agent frame, m/s
+        steps = np.arange(1, batch.agent_future.shape[-2] + 1) * dt
+        traj = steps[:, None] * vel[..., None, None, :]  # [B, A, 1, F, 2]
+        acc = metrics_lib.accumulate(
+            jnp.asarray(traj, jnp.float32),
+            jnp.zeros(traj.shape[:-2]),
+            batch.agent_future,
+            batch.agent_future_mask,
+            batch.agent_is_target,
+            batch.agent_type,
+            miss_threshold_m=miss_threshold_m,
+        )
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+    return finalize(accumulated)
+
+
+def evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    *,
+    checkpoint: str = "latest",
+    split: str = "val",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluates a checkpoint of the run in ``workdir`` on ``split``.
+
+    Prints a metrics table (overall and per agent type) and writes
+    ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
+    per-type sub-objects) and ``.npz`` (per target: scene id, agent id, agent type, global
+    trajectories [K, F, 2], probabilities [K]).
+
+    Returns:
+      The content of the JSON file.
+    """
+    workdir = os.path.abspath(workdir)
+    ckpts = Checkpoints(
+        os.path.join(workdir, "checkpoints"),
+        keep=config.train.keep_checkpoints,
+        best_metric=BEST_METRIC,
+    )
+    manager, step = ckpts.resolve(checkpoint)
+    del manager
+    source, cached = load_split(config, workdir, split, progress=progress)
+    mesh = pipeline.make_mesh()
+    _check_batch_sizes(config.train, mesh)
+    model = make_model(config.model, source.num_future)
+    # The optimizer only shapes the restore target; its hyper-parameters do not matter here.
+    tx, _ = training.make_optimizer(
+        config.optim.learning_rate,
+        config.optim.weight_decay,
+        1,
+        2,
+        clip_norm=config.optim.clip_norm,
+    )
+    sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
+    state, _, step = ckpts.restore(checkpoint, _abstract_state(model, sample, tx, mesh))
+    ckpts.close()
+    params = state.params
+
+    eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
+    predict = make_predict_fn(model)
+    batch_size = config.train.eval_batch_size
+    accumulated, rows = None, []
+    host_batches = pipeline.eval_batches(cached, batch_size)
+    for batch in _device_batches(cached, batch_size, mesh, desc=f"eval {split}", progress=progress):
+        acc = eval_step(params, batch)
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+        rows.append(
+            _target_rows(
+                next(host_batches), jax.device_get(predict(params, batch)), cached.scene_ids
+            )
+        )
+    result = finalize(accumulated)
+    print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
+
+    out = {
+        **result["overall"],
+        **{k: v for k, v in result.items() if k != "overall"},
+        "split": split,
+        "checkpoint": str(checkpoint),
+        "step": int(step),
+    }
+    eval_dir = os.path.join(workdir, "eval")
+    os.makedirs(eval_dir, exist_ok=True)
+    stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
+    with open(stem + ".json", "w") as f:
+        json.dump(_json_safe(out), f, indent=2, allow_nan=False)
+    np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+    print(f"wrote {stem}.json and {stem}.npz")
+    return out
+
+
+def _target_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """One row per real target agent of a batch (padding scenes have no targets)."""
+    b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
+    return {
+        "scene_id": np.asarray([scene_ids[i] for i in batch.scene_index[b]], dtype=str),
+        "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
+        "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
+        "trajectories": np.asarray(pred.trajectories[b, a], np.float32),
+        "probabilities": np.asarray(pred.probabilities[b, a], np.float32),
+    }
+
+
+def format_table(result: Mapping[str, Mapping[str, float]], *, title: str = "") -> str:
+    """A plain-text table: one row per group (overall, agent types), one column per metric."""
+    columns = ("minADE", "minFDE", "MR", "brier_minFDE", "num_targets")
+    lines = [title] if title else []
+    lines.append(f"{'':<12}" + "".join(f"{c:>14}" for c in columns))
+    for group, values in result.items():
+        cells = []
+        for c in columns:
+            v = values.get(c, float("nan"))
+            cells.append(f"{int(v):>14d}" if c == "num_targets" else f"{v:>14.4f}")
+        lines.append(f"{group:<12}" + "".join(cells))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------
+# Small helpers
+# ----------------------------------------------------------------------------------------
+
+
+def _format_overall(result: Mapping[str, Any]) -> str:
+    o = result["overall"]
+    return (
+        f"minADE {o['minADE']:.3f} m, minFDE {o['minFDE']:.3f} m, MR {o['MR']:.3f} "
+        f"({int(o['num_targets'])} targets)"
+    )
+
+
+def _curve_baseline(baseline: Mapping[str, Any]) -> dict[str, float]:
+    return {k: baseline["overall"][k] for k in ("minADE", "minFDE")}
+
+
+def _to_floats(metrics: Mapping[str, Any]) -> dict[str, float]:
+    return {k: float(np.asarray(v)) for k, v in metrics.items()}
+
+
+def finalize(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
+    """Host floats of ``metrics.finalize``, groups in ``metrics.GROUPS`` order (overall
+    first); ``num_targets`` as int."""
+    result = metrics_lib.finalize(jax.device_get(accumulated))
+    out = {}
+    for group in metrics_lib.GROUPS:
+        values = {k: float(np.asarray(v)) for k, v in result[group].items()}
+        values["num_targets"] = int(values["num_targets"])
+        out[group] = values
+    return out
+
+
+def _without_empty_groups(tree: Mapping[str, Any]) -> dict[str, Any]:
+    """Drops metric groups without targets (their metrics are NaN) anywhere in ``tree``."""
+    return {
+        k: _without_empty_groups(v) if isinstance(v, Mapping) else v
+        for k, v in tree.items()
+        if not (isinstance(v, Mapping) and v.get("num_targets", 1) == 0)
+    }
+
+
+def _json_safe(tree: Any) -> Any:
+    """NaN -> None, so the file is strict JSON (groups without targets have no mean)."""
+    if isinstance(tree, Mapping):
+        return {k: _json_safe(v) for k, v in tree.items()}
+    if isinstance(tree, float) and not math.isfinite(tree):
+        return None
+    return tree
+
+
+class _Window:
+    """Training metrics between two log rows: mean scalars, merged metric accumulators."""
+
+    def __init__(self):
+        self.rows: list[dict[str, float]] = []
+        self.acc = None
+
+    def add(self, values: dict[str, float], acc: Any) -> None:
+        self.rows.append(values)
+        self.acc = acc if self.acc is None else metrics_lib.merge(self.acc, acc)
+
+    def summary(self) -> dict[str, float]:
+        out = {k: float(np.mean([r[k] for r in self.rows])) for k in self.rows[0]}
+        out["lr"] = out.pop("learning_rate")  # the mean over the window's updates
+        overall = finalize(self.acc)["overall"]
+        out.update({k: overall[k] for k in ("minADE", "minFDE", "MR")})
+        return out
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)

@@ -1,0 +1,196 @@
+"""End to end on configs/tiny.py: train.py and evaluate.py write every promised file, a resumed
+run ends where an uninterrupted one does, and bad configs, data and losses stop with clear
+errors.
+
+The runs go through the command-line entry points in subprocesses that share one persistent
+XLA compilation cache, so the model is compiled once for the whole module.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from configs import tiny
+from hdgt_jax import experiment
+from hdgt_jax.data import pipeline
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = 8  # tiny: num_steps 8, log every 2, evaluate and checkpoint every 4
+
+
+def _run(script: str, *args: str, cache: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu"}
+    return subprocess.run(
+        [sys.executable, script, *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def _state(workdir: Path, step: int, kind: str = "periodic"):
+    """The train-state tree of a checkpoint, as nested dicts of numpy arrays."""
+    with ocp.StandardCheckpointer() as ckptr:
+        return ckptr.restore(workdir / "checkpoints" / kind / str(step) / "state")
+
+
+def _steps(workdir: Path, kind: str = "periodic") -> list[int]:
+    return sorted(
+        int(p.name) for p in (workdir / "checkpoints" / kind).iterdir() if p.name.isdigit()
+    )
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    # One directory per session, shared with the data-parallel test.
+    return tmp_path_factory.getbasetemp() / "xla_cache"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, cache):
+    workdir = tmp_path_factory.mktemp("run") / "tiny"
+    train = _run("train.py", f"--workdir={workdir}", "--config=configs/tiny.py", cache=cache)
+    assert train.returncode == 0, train.stderr[-5000:]
+    evaluation = _run("evaluate.py", f"--workdir={workdir}", "--checkpoint=best", cache=cache)
+    assert evaluation.returncode == 0, evaluation.stderr[-5000:]
+    return workdir, train, evaluation
+
+
+def test_training_writes_config_metrics_tensorboard_plots_and_checkpoints(trained):
+    workdir, train, _ = trained
+    assert json.loads((workdir / "config.json").read_text()) == tiny.get_config().to_dict()
+    assert "constant-velocity baseline on val: minADE" in train.stdout
+
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 2, 4, 6, 8]
+    assert {"baseline/val/overall/minADE", "baseline/val/overall/minFDE"} <= set(rows[0])
+    for row in rows[1:]:
+        for key in ("loss", "reg_loss", "cls_loss", "lr", "grad_norm", "scenes_per_s", "minADE"):
+            assert f"train/{key}" in row, (key, row)
+    for row in (rows[2], rows[4]):
+        assert {f"val/overall/{m}" for m in ("minADE", "minFDE", "MR", "brier_minFDE")} <= set(row)
+        assert "val/vehicle/minADE" in row
+    for row in rows:
+        for key, value in row.items():
+            assert math.isfinite(value), (row["step"], key, value)
+    assert rows[1]["train/lr"] < rows[2]["train/lr"]  # warm-up
+
+    events = list((workdir / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 1000
+    assert (workdir / "plots" / "curves.png").stat().st_size > 10_000
+    for step in (4, 8):
+        plots = list((workdir / "plots").glob(f"pred_{step}_*.png"))
+        assert len(plots) == tiny.get_config().train.num_eval_plot_scenes
+    assert _steps(workdir) == [4, 8]
+    assert len(_steps(workdir, "best")) == 1
+    for leaf in jax.tree.leaves(_state(workdir, STEPS)["params"]):
+        assert np.isfinite(leaf).all()
+
+
+def test_evaluate_writes_metrics_and_predictions(trained):
+    workdir, _, evaluation = trained
+    assert "minADE" in evaluation.stdout and "vehicle" in evaluation.stdout
+    result = json.loads((workdir / "eval" / "val_best.json").read_text())
+    for key in ("minADE", "minFDE", "MR", "brier_minFDE", "num_targets"):
+        assert math.isfinite(result[key])
+    assert result["vehicle"]["num_targets"] == result["num_targets"] > 0  # vehicles only
+    assert result["pedestrian"] == {**result["pedestrian"], "num_targets": 0, "minADE": None}
+    # Same parameters, same data: the numbers logged at the best step during training.
+    best = _steps(workdir, "best")[0]
+    assert result["step"] == best
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    logged = next(r for r in rows if r["step"] == best)
+    for key in ("minADE", "minFDE", "MR", "brier_minFDE"):
+        assert result[key] == pytest.approx(logged[f"val/overall/{key}"], rel=1e-5)
+
+    pred = np.load(workdir / "eval" / "val_best.npz")
+    config = tiny.get_config()
+    val = pipeline.load_cache(next((workdir / "cache").glob("val-*")).as_posix())
+    num_targets = int(val.arrays["agent_is_target"].sum())
+    k, f = config.model.num_modes, 30
+    assert pred["trajectories"].shape == (num_targets, k, f, 2)
+    assert pred["probabilities"].shape == (num_targets, k)
+    assert pred["scene_id"].shape == pred["agent_id"].shape == (num_targets,)
+    assert set(pred["scene_id"]) <= set(val.scene_ids)
+    assert np.isfinite(pred["trajectories"]).all()
+    np.testing.assert_allclose(pred["probabilities"].sum(-1), 1.0, rtol=1e-5)
+    assert (np.diff(pred["probabilities"], axis=-1) <= 0).all()  # most likely first
+
+
+def test_resumed_run_ends_with_the_parameters_of_an_uninterrupted_run(trained, tmp_path, cache):
+    workdir, _, _ = trained
+    resumed = tmp_path / "resumed"
+    shutil.copytree(workdir, resumed)
+    # The run "died" after its step-4 checkpoint: everything saved later is gone.
+    for kind in ("periodic", "best"):
+        for step in _steps(resumed, kind):
+            if step > 4:
+                shutil.rmtree(resumed / "checkpoints" / kind / str(step))
+    again = _run("train.py", f"--workdir={resumed}", "--config=configs/tiny.py", cache=cache)
+    assert again.returncode == 0, again.stderr[-5000:]
+    assert "at step 4 (epoch 1, batch 1)" in again.stdout  # 3 batches of 4 scenes per epoch
+    uninterrupted, restarted = _state(workdir, STEPS), _state(resumed, STEPS)
+    assert jax.tree.structure(uninterrupted) == jax.tree.structure(restarted)
+    for a, b in zip(jax.tree.leaves(uninterrupted), jax.tree.leaves(restarted), strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    rows = [json.loads(line) for line in (resumed / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 2, 4, 6, 8]
+
+
+def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
+    workdir, _, _ = trained
+    config = tiny.get_config()
+    config.model.hidden = 32
+    config.data.max_agents = 7
+    config.train.num_steps = 12  # allowed: extends the run
+    with pytest.raises(ValueError, match="cannot resume") as err:
+        experiment.train_and_evaluate(config, str(workdir))
+    message = str(err.value)
+    assert "2 field(s)" in message
+    assert "model.hidden: 16 -> 32" in message and "data.max_agents: 6 -> 7" in message
+    assert "train.num_steps:" not in message
+
+
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(trained, tmp_path, cache):
+    workdir, _, _ = trained
+    run = tmp_path / "nan"
+    args = [
+        f"--workdir={run}",
+        "--config=configs/tiny.py",
+        f"--config.data.cache_dir={workdir}/cache",
+        "--config.train.debug_nan_at_step=5",
+        "--config.train.checkpoint_every=2",
+    ]
+    result = _run("train.py", *args, cache=cache)
+    assert result.returncode != 0
+    assert "FloatingPointError: non-finite training metrics at step 6" in result.stderr
+    assert "the last good checkpoint is step 4" in result.stderr
+    assert _steps(run) == [2, 4]
+    for leaf in jax.tree.leaves(_state(run, 4)):
+        assert np.isfinite(leaf).all()
+
+
+@pytest.mark.parametrize("make_dir", [False, True], ids=["missing", "empty"])
+def test_missing_or_empty_data_dir_is_a_clear_error(tmp_path, make_dir):
+    data_dir = tmp_path / "interaction"
+    if make_dir:
+        data_dir.mkdir()
+    config = tiny.get_config()
+    config.data.dataset = "interaction"
+    config.data.data_dir = str(data_dir)
+    reason = "is empty" if make_dir else "does not exist"
+    with pytest.raises(ValueError, match=f"data.data_dir '{data_dir}'.*{reason}"):
+        experiment.train_and_evaluate(config, str(tmp_path / "run"))

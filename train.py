@@ -1,0 +1,40 @@
+r"""Trains HDGT: ``python train.py --workdir DIR [--config configs/X.py] [--config.a.b=v]``.
+
+Re-running the same command on the same workdir resumes from its latest checkpoint. See the
+README for what the run prints and writes.
+"""
+
+import os
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from hdgt_jax import experiment
+
+_DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and plots.")
+_DISTRIBUTED = flags.DEFINE_bool(
+    "distributed", False, "Call jax.distributed.initialize() first (multi-host runs)."
+)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", _DEFAULT_CONFIG, "Training configuration file.", lock_config=True
+)
+flags.mark_flags_as_required(["workdir"])
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
+    if not flags.FLAGS["verbosity"].present:
+        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
+        logging.set_verbosity(logging.WARNING)
+    if _DISTRIBUTED.value:
+        import jax
+
+        jax.distributed.initialize()
+    experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+
+
+if __name__ == "__main__":
+    app.run(main)
