@@ -1,0 +1,37 @@
+"""Jitted batch inference: global-frame trajectories and sorted mode probabilities."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from hdgt_jax.ops import geometry
+from hdgt_jax.types import Batch, Prediction
+
+
+def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
+    """Builds the jitted ``predict(params, batch) -> Prediction``.
+
+    ``params`` is the model's parameter tree (``state.params``). For every agent slot the
+    K modes are sorted by probability, most likely first, and mapped from the agent frame
+    to the scene frame with ``agent_ref``; rows with ``target_mask`` False are not
+    prediction targets (padding or context agents) and should be ignored.
+    """
+
+    def predict(params, batch: Batch) -> Prediction:
+        traj, logits = jax.vmap(lambda graph: model.apply({"params": params}, graph))(batch)
+        probs = jax.nn.softmax(logits, axis=-1)  # [B, A, K]
+        order = jnp.argsort(-probs, axis=-1, stable=True)
+        probs = jnp.take_along_axis(probs, order, axis=-1)
+        traj = jnp.take_along_axis(traj, order[..., None, None], axis=2)  # [B, A, K, F, 2]
+        ref = batch.agent_ref[:, :, None, None, :]
+        return Prediction(
+            trajectories=geometry.to_global(traj, ref),
+            probabilities=probs,
+            target_mask=batch.agent_is_target,
+        )
+
+    return jax.jit(predict)

@@ -1,0 +1,197 @@
+"""Optimizer, train state, and the jitted train and eval steps.
+
+``train_step(state, batch, rng)`` is one XLA program: agent-drop augmentation, the forward
+pass of the per-scene model ``jax.vmap``-ed over the batch, the winner-take-all loss, its
+gradient, gradient clipping + AdamW, and the metric accumulators. The state is donated and
+the step's key is ``fold_in(rng, state.step)``, so a run is reproducible from one key and
+resumable from a checkpointed state.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import chex
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training import train_state
+
+from hdgt_jax import losses, metrics
+from hdgt_jax.types import Batch, EdgeType, SceneGraph
+
+TrainState = train_state.TrainState
+
+
+def make_optimizer(
+    learning_rate: float,
+    weight_decay: float,
+    warmup_steps: int,
+    total_steps: int,
+    clip_norm: float = 10.0,
+) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """Global-norm clipping, then AdamW with linear warm-up from 0 and linear decay to 0.
+
+    Args:
+      learning_rate: peak learning rate, reached after ``warmup_steps`` (paper: 5e-4).
+      weight_decay: AdamW decoupled weight decay (paper: 1e-4), on every parameter.
+      warmup_steps: steps of the linear warm-up (paper: one epoch); may be 0.
+      total_steps: the learning rate reaches 0 at this step.
+      clip_norm: maximum global gradient norm.
+
+    Returns:
+      (optimizer, schedule): ``schedule(step)`` is the learning rate of update ``step``.
+      The learning rate is also stored in the optimizer state (``optax.inject_hyperparams``),
+      which is where ``train_step`` reads it for its metrics.
+    """
+    if not learning_rate > 0:
+        raise ValueError(f"make_optimizer: learning_rate must be > 0, got {learning_rate}")
+    if weight_decay < 0:
+        raise ValueError(f"make_optimizer: weight_decay must be >= 0, got {weight_decay}")
+    if not 0 <= warmup_steps < total_steps:
+        raise ValueError(
+            "make_optimizer: need 0 <= warmup_steps < total_steps, got "
+            f"warmup_steps={warmup_steps}, total_steps={total_steps}"
+        )
+    if not clip_norm > 0:
+        raise ValueError(f"make_optimizer: clip_norm must be > 0, got {clip_norm}")
+    decay = optax.linear_schedule(learning_rate, 0.0, total_steps - warmup_steps)
+    if warmup_steps:
+        warmup = optax.linear_schedule(0.0, learning_rate, warmup_steps)
+        schedule = optax.join_schedules([warmup, decay], boundaries=[warmup_steps])
+    else:
+        schedule = decay
+    tx = optax.chain(
+        optax.clip_by_global_norm(clip_norm),
+        optax.inject_hyperparams(optax.adamw)(learning_rate=schedule, weight_decay=weight_decay),
+    )
+    return tx, schedule
+
+
+def first_scene(batch: Batch) -> SceneGraph:
+    """The first scene of a batch (no batch axis), e.g. to initialise the model."""
+    if batch.agent_mask.ndim != 2:
+        raise ValueError(
+            f"expected a Batch with a leading batch axis, got agent_mask of shape "
+            f"{batch.agent_mask.shape}"
+        )
+    return jax.tree.map(lambda x: x[0], batch)
+
+
+def create_train_state(
+    rng: chex.PRNGKey,
+    model: nn.Module,
+    sample_batch: Batch,
+    tx: optax.GradientTransformation,
+) -> TrainState:
+    """Initialises the model on the first scene of ``sample_batch`` (shapes only matter)."""
+    variables = jax.jit(model.init)(rng, first_scene(sample_batch))
+    return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx)
+
+
+def drop_agents(graph: SceneGraph, key: chex.PRNGKey, rate: float) -> SceneGraph:
+    """Agent-drop augmentation for one scene: each real non-target agent is dropped with
+    probability ``rate``: its node mask and every edge slot from or to it are cleared."""
+    candidates = graph.agent_mask & ~graph.agent_is_target
+    keep = ~(candidates & (jax.random.uniform(key, graph.agent_mask.shape) < rate))
+    edges = {}
+    for name, es in graph.edges.items():
+        edge_type = EdgeType(name)
+        mask = es.mask
+        if edge_type.src == "agent":
+            mask = mask & jnp.take(keep, es.src, axis=0)
+        if edge_type.dst == "agent":
+            mask = mask & keep[:, None]
+        edges[name] = es.replace(mask=mask)
+    return graph.replace(agent_mask=graph.agent_mask & keep, edges=edges)
+
+
+def _learning_rate(opt_state: optax.OptState) -> chex.Array | None:
+    """The learning rate of the last update, if the optimizer injects it (make_optimizer)."""
+    return optax.tree_utils.tree_get(
+        opt_state, "learning_rate", filtering=lambda _, value: isinstance(value, jax.Array)
+    )
+
+
+def _forward(apply_fn: Callable, params, batch: Batch) -> tuple[chex.Array, chex.Array]:
+    """Per-scene model over the batch: traj [B, A, K, F, 2], logits [B, A, K]."""
+    return jax.vmap(lambda graph: apply_fn({"params": params}, graph))(batch)
+
+
+def _accumulate(traj, logits, batch: Batch, miss_threshold_m: float) -> metrics.Accumulators:
+    return metrics.accumulate(
+        traj,
+        logits,
+        batch.agent_future,
+        batch.agent_future_mask,
+        batch.agent_is_target,
+        batch.agent_type,
+        miss_threshold_m,
+    )
+
+
+def make_train_step(
+    agent_drop_rate: float = 0.1,
+    cls_weight: float = 0.1,
+    miss_threshold_m: float = 2.0,
+) -> Callable[[TrainState, Batch, chex.PRNGKey], tuple[TrainState, dict]]:
+    """Builds the jitted ``train_step(state, batch, rng) -> (state, metrics)``.
+
+    ``state`` is donated: do not use it after the call. ``rng`` is the run's base key; the
+    step key is ``fold_in(rng, state.step)``.
+
+    The metrics dict holds float scalars "loss", "reg_loss", "cls_loss", "num_targets",
+    "grad_norm" (before clipping), "learning_rate" (the rate this update used; present when
+    the optimizer comes from ``make_optimizer``) and "accumulators" (``metrics.accumulate``
+    of this batch, to ``metrics.merge`` across steps and ``metrics.finalize``).
+    """
+    if not 0 <= agent_drop_rate < 1:
+        raise ValueError(
+            f"make_train_step: agent_drop_rate must be in [0, 1), got {agent_drop_rate}"
+        )
+
+    def train_step(state: TrainState, batch: Batch, rng: chex.PRNGKey):
+        key = jax.random.fold_in(rng, state.step)
+        keys = jax.random.split(key, batch.agent_mask.shape[0])
+        batch = jax.vmap(functools.partial(drop_agents, rate=agent_drop_rate))(batch, keys)
+
+        def loss_fn(params):
+            traj, logits = _forward(state.apply_fn, params, batch)
+            out = losses.winner_take_all_loss(
+                traj,
+                logits,
+                batch.agent_future,
+                batch.agent_future_mask,
+                batch.agent_is_target,
+                cls_weight,
+            )
+            return out["loss"], (out, traj, logits)
+
+        grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+        (_, (out, traj, logits)), grads = grad_fn(state.params)
+        state = state.apply_gradients(grads=grads)
+        step_metrics = {
+            **out,
+            "grad_norm": optax.tree.norm(grads),
+            "accumulators": _accumulate(traj, logits, batch, miss_threshold_m),
+        }
+        learning_rate = _learning_rate(state.opt_state)
+        if learning_rate is not None:
+            step_metrics["learning_rate"] = learning_rate
+        return state, step_metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_eval_step(
+    model: nn.Module, miss_threshold_m: float = 2.0
+) -> Callable[[dict, Batch], metrics.Accumulators]:
+    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping)."""
+
+    def eval_step(params, batch: Batch) -> metrics.Accumulators:
+        traj, logits = _forward(model.apply, params, batch)
+        return _accumulate(traj, logits, batch, miss_threshold_m)
+
+    return jax.jit(eval_step)

@@ -1,0 +1,223 @@
+"""Optimizer schedule and clipping, agent-drop augmentation, the jitted train/eval steps
+(metrics, one compilation per padding, no host callback, donated state), and learning:
+300 steps on 8 synthetic scenes cut the training loss by at least 80 %."""
+
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hdgt_jax import metrics, training
+from hdgt_jax.data import synthetic
+from hdgt_jax.data.graph import build_graph
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.types import EdgeType, collate
+from tests import graph_factory as gf
+
+GRAPH_CONFIG = GraphConfig(
+    max_agents=12,
+    max_lanes=24,
+    max_signs=8,
+    lane_points=10,
+    sign_points=10,
+    max_in_edges={
+        "agent2agent": 6,
+        "lane2agent": 6,
+        "sign2agent": 3,
+        "agent2lane": 3,
+        "agent2sign": 3,
+        "lane_next": 2,
+        "lane_prev": 2,
+        "lane_left": 1,
+        "lane_right": 1,
+    },
+)
+MODEL = HDGT(hidden=32, num_layers=2, num_heads=4, num_modes=6, num_future=30)
+NUM_STEPS = 300
+
+
+@functools.cache
+def scenes_batch():
+    """The 8 synthetic training scenes, as one batch (numpy)."""
+    scenes = synthetic.generate(8, split="train", seed=0)
+    return collate([build_graph(s, GRAPH_CONFIG, scene_index=i) for i, s in enumerate(scenes)])
+
+
+def half(batch, which: int):
+    return jax.tree.map(lambda x: x[4 * which : 4 * which + 4], batch)
+
+
+@functools.cache
+def initial_params():
+    tx, _ = training.make_optimizer(1e-3, 1e-4, 10, 100)
+    return training.create_train_state(jax.random.key(0), MODEL, half(scenes_batch(), 0), tx).params
+
+
+def fresh_state(learning_rate=2e-3, warmup=20, total=NUM_STEPS):
+    """A new state (the step donates its input) from the cached initial parameters."""
+    tx, _ = training.make_optimizer(learning_rate, 1e-4, warmup, total)
+    params = jax.tree.map(jnp.array, initial_params())
+    return training.TrainState.create(apply_fn=MODEL.apply, params=params, tx=tx)
+
+
+@functools.cache
+def train_step():
+    return training.make_train_step()
+
+
+# ----------------------------------------------------------------------------------------
+# Optimizer
+# ----------------------------------------------------------------------------------------
+
+
+def test_schedule_warms_up_then_decays_to_zero():
+    _, schedule = training.make_optimizer(1e-3, 1e-4, warmup_steps=10, total_steps=50)
+    for step, lr in [(0, 0.0), (5, 5e-4), (10, 1e-3), (30, 5e-4), (50, 0.0), (80, 0.0)]:
+        np.testing.assert_allclose(schedule(step), lr, atol=1e-9, err_msg=f"step {step}")
+    _, no_warmup = training.make_optimizer(1e-3, 0.0, warmup_steps=0, total_steps=4)
+    np.testing.assert_allclose([no_warmup(s) for s in range(5)], [1e-3, 7.5e-4, 5e-4, 2.5e-4, 0])
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(learning_rate=0.0), "learning_rate"),
+        (dict(weight_decay=-1.0), "weight_decay"),
+        (dict(warmup_steps=100), "warmup_steps"),
+        (dict(clip_norm=0.0), "clip_norm"),
+    ],
+)
+def test_optimizer_rejects_bad_arguments(kwargs, field):
+    args = dict(learning_rate=1e-3, weight_decay=1e-4, warmup_steps=10, total_steps=100)
+    with pytest.raises(ValueError, match=field):
+        training.make_optimizer(**{**args, **kwargs})
+
+
+def test_gradient_is_clipped_to_global_norm():
+    tx, _ = training.make_optimizer(1e-3, 0.0, 1, 10, clip_norm=10.0)
+    params = {"w": jnp.zeros(4)}
+    grads = {"w": jnp.array([100.0, 0.0, 0.0, 0.0])}
+    _, state = tx.update(grads, tx.init(params), params)
+    (adam_state, *_) = state[1].inner_state
+    # Adam's first moment after one step is (1 - b1) * clipped gradient.
+    np.testing.assert_allclose(adam_state.mu["w"], [1.0, 0, 0, 0], rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------
+# Agent drop
+# ----------------------------------------------------------------------------------------
+
+
+def test_agent_drop_masks_nodes_and_their_edges_only():
+    sizes = gf.Sizes(agents=30, max_agents=32)
+    graph = gf.random_graph(0, sizes)
+    drop = jax.jit(jax.vmap(training.drop_agents, in_axes=(None, 0, None)), static_argnums=2)
+    dropped = drop(graph, jax.random.split(jax.random.key(1), 200), 0.1)
+    kept = np.asarray(dropped.agent_mask)  # [200, A]
+    candidates = graph.agent_mask & ~graph.agent_is_target
+    assert np.all(kept[:, graph.agent_is_target])
+    assert not np.any(kept[:, ~graph.agent_mask])
+    rate = 1 - kept[:, candidates].mean()
+    assert 0.08 < rate < 0.12, rate
+    for name, es in graph.edges.items():
+        et = EdgeType(name)
+        expected = np.broadcast_to(es.mask, kept.shape[:1] + es.mask.shape)
+        if et.src == "agent":
+            expected = expected & np.take_along_axis(kept[:, None, :], es.src[None], axis=2)
+        if et.dst == "agent":
+            expected = expected & kept[:, :, None]
+        np.testing.assert_array_equal(dropped.edges[name].mask, expected, err_msg=name)
+        np.testing.assert_array_equal(dropped.edges[name].src[0], es.src)
+    unchanged = jax.jit(training.drop_agents, static_argnums=2)(graph, jax.random.key(2), 0.0)
+    chex.assert_trees_all_equal(unchanged, graph)
+
+
+# ----------------------------------------------------------------------------------------
+# Train and eval steps
+# ----------------------------------------------------------------------------------------
+
+
+def test_train_step_metrics_compile_once_and_donate():
+    step = train_step()
+    batch = scenes_batch()
+    state = fresh_state()
+    rng = jax.random.key(3)
+    compiles = []
+    listener = lambda name, *_a, **_k: compiles.append(name)  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        state, first = step(state, half(batch, 0), rng)
+        old = state
+        state, second = step(state, half(batch, 1), rng)  # other scenes, same padding
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles.count("/jax/core/compile/backend_compile_duration") == 1
+    assert all(x.is_deleted() for x in jax.tree.leaves(old.params))
+    assert int(state.step) == 2
+
+    expected = {"loss", "reg_loss", "cls_loss", "num_targets", "grad_norm", "learning_rate"}
+    assert expected | {"accumulators"} == set(second)
+    chex.assert_tree_all_finite({k: second[k] for k in expected})
+    # Warm-up: the first update uses learning rate 0, the second 2e-3 / 20.
+    np.testing.assert_allclose(first["learning_rate"], 0.0)
+    np.testing.assert_allclose(second["learning_rate"], 1e-4, rtol=1e-6)
+    np.testing.assert_allclose(
+        second["loss"], second["reg_loss"] + 0.1 * second["cls_loss"], rtol=1e-6
+    )
+    acc = second["accumulators"]
+    assert int(acc["overall"]["count"]) == int(second["num_targets"]) > 0
+
+    text = step.lower(state, half(batch, 0), rng).as_text()
+    assert "callback" not in text.lower()
+
+
+def test_eval_step_matches_model_and_merges():
+    eval_step = training.make_eval_step(MODEL)
+    params = initial_params()
+    batch = scenes_batch()
+    parts = [eval_step(params, half(batch, i)) for i in range(2)]
+    merged = metrics.finalize(metrics.merge(*parts))
+    traj, logits = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))({"params": params}, batch)
+    direct = metrics.finalize(
+        metrics.accumulate(
+            traj,
+            logits,
+            batch.agent_future,
+            batch.agent_future_mask,
+            batch.agent_is_target,
+            batch.agent_type,
+        )
+    )
+    for group in metrics.GROUPS:
+        for key, value in direct[group].items():
+            np.testing.assert_allclose(merged[group][key], value, rtol=1e-4, err_msg=key)
+    assert int(merged["overall"]["num_targets"]) == int(batch.agent_is_target.sum())
+
+
+def test_training_on_eight_synthetic_scenes_cuts_the_loss_by_80_percent():
+    step = train_step()
+    # Two batches of 4 scenes, alternated: the same padding as above, so no new compilation.
+    halves = [jax.device_put(half(scenes_batch(), i)) for i in range(2)]
+    state = fresh_state()
+    rng = jax.random.key(0)
+    losses = []
+    for i in range(NUM_STEPS):
+        state, out = step(state, halves[i % 2], rng)
+        losses.append(out["loss"])
+    losses = np.asarray(jax.device_get(losses))
+    assert np.all(np.isfinite(losses))
+    start, end = losses[:10].mean(), losses[-10:].mean()
+    print(f"training loss: first 10 steps {start:.3f}, last 10 steps {end:.3f}")
+    assert end <= 0.2 * start, (start, end)
+
+
+def test_create_train_state_needs_a_batch_axis():
+    tx, _ = training.make_optimizer(1e-3, 0.0, 0, 10)
+    with pytest.raises(ValueError, match="batch axis"):
+        training.create_train_state(jax.random.key(0), MODEL, gf.random_graph(0), tx)
