@@ -75,27 +75,32 @@ def test_switches_change_the_parameter_tree():
 
     default = tree("default")
     assert {f"rel_{e}" for e in ("agent2agent", "lane_next", "sign2agent")} <= set(
-        default["layer_0"]
+        default["layers"]
     )
     # The last layer updates agents only: no lane/sign node update, no edge update.
-    assert set(default["layer_1"]) == {
+    assert set(default["last_layer"]) == {
         "norm_agent",
         "node_agent",
         "rel_agent2agent",
         "rel_lane2agent",
         "rel_sign2agent",
     }
-    assert "edge_out" not in default["layer_1"]["rel_agent2agent"]
+    assert "edge_out" not in default["last_layer"]["rel_agent2agent"]
     no_map = tree("no_map")
     assert "lane_encoder" not in no_map and "sign_encoder" not in no_map
-    assert set(no_map["layer_0"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
-    merged = tree("merged_lane_edges")["layer_0"]
+    assert set(no_map["layers"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
+    merged = tree("merged_lane_edges")["layers"]
     assert "rel_lane2lane" in merged and "rel_lane_next" not in merged
     homogeneous = tree("homogeneous")
-    assert set(homogeneous["layer_0"]) == {"norm_shared", "node_shared", "rel_shared"}
+    assert set(homogeneous["layers"]) == {"norm_shared", "node_shared", "rel_shared"}
     assert homogeneous["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == 1
     assert default["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == len(AgentType)
-    assert "query" not in tree("gcn")["layer_0"]["rel_agent2agent"]
+    assert "query" not in tree("gcn")["layers"]["rel_agent2agent"]
+    # The layers before the last are one scanned layer with stacked parameters.
+    deep = HDGT(**{**BASE, "num_layers": 4})
+    shapes = jax.eval_shape(deep.init, jax.random.key(0), gf.random_graph(0, SIZES))["params"]
+    kernel = shapes["layers"]["rel_lane2agent"]["edge_out"]["kernel"]
+    assert kernel.shape == (3, BASE["hidden"], BASE["hidden"])
 
 
 def test_jit_matches_no_jit():
@@ -216,13 +221,12 @@ def test_gradients_finite_and_zero_for_padding_only_parameters():
     assert not all_zero(grads["lane_encoder"])
     assert all_zero(grads["sign_encoder"])
     assert all_zero(grads["view_shift_sign"])
-    for layer in ("layer_0", "layer_1"):
+    for layer in ("layers", "last_layer"):
         assert all_zero(grads[layer]["rel_sign2agent"])
-    assert all_zero(grads["layer_0"]["rel_agent2sign"])
-    assert all_zero(grads["layer_0"]["node_sign"])
+    assert all_zero(grads["layers"]["rel_agent2sign"])
+    assert all_zero(grads["layers"]["node_sign"])
     # Per-type parameter sets of types that only padded agents have.
     unused = slice(int(AgentType.CYCLIST), None)
-    assert all_zero(jax.tree.map(lambda x: x[unused], grads["agent_encoder"]["history_cnn"]))
     assert all_zero(jax.tree.map(lambda x: x[unused], grads["heads"]))
     assert all_zero(grads["agent_encoder"]["type_embed"]["embedding"][unused])
     assert not all_zero(jax.tree.map(lambda x: x[: unused.start], grads["heads"]))

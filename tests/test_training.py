@@ -59,11 +59,17 @@ def initial_params():
     return training.create_train_state(jax.random.key(0), MODEL, half(scenes_batch(), 0), tx).params
 
 
-def fresh_state(learning_rate=2e-3, warmup=20, total=NUM_STEPS):
+@functools.cache
+def optimizer():
+    # One optimizer object: it is a static field of the train state, so a new one would
+    # mean a new compilation of the step.
+    return training.make_optimizer(2e-3, 1e-4, 20, NUM_STEPS)[0]
+
+
+def fresh_state():
     """A new state (the step donates its input) from the cached initial parameters."""
-    tx, _ = training.make_optimizer(learning_rate, 1e-4, warmup, total)
     params = jax.tree.map(jnp.array, initial_params())
-    return training.TrainState.create(apply_fn=MODEL.apply, params=params, tx=tx)
+    return training.TrainState.create(apply_fn=MODEL.apply, params=params, tx=optimizer())
 
 
 @functools.cache

@@ -1,23 +1,29 @@
 """Node encoders (paper Sec. 3.3): each node's input, in its own frame, -> one vector.
 
 * agents: a ResNet-like 1-D CNN over the history (3 stages x 2 residual blocks, widths
-  H/4, H/2, H as in LaneGCN's ActorNet, stride 2 between stages), max-pooled over time;
+  H/4, H/2, H as in LaneGCN's ActorNet, stride 2 between stages), max-pooled over time,
+  plus an agent-type embedding. The paper uses "a shared 1D-CNN" for all agents (our design
+  notes list the temporal encoder among the per-type parts; we follow the paper, which also
+  keeps this encoder at a quarter of the cost of four per-type copies);
 * lanes and signs: a two-layer simplified PointNet over per-point (x, y, unit tangent)
   features, with learnable sub-type embeddings; lanes add their traffic-light state over
   the history and their stop-sign control;
-* ``ViewShift``: the initial edge feature e0(u -> v) = MLP_type(u)(concat[u0, DeltaPose]).
+* ``ViewShift``: the initial edge feature e0(u -> v) = MLP_type(u)(concat[u0, DeltaPose]),
+  one MLP per source *node* type (agent, lane, sign), as in the paper's Eq. (1).
 
-Shape letters: N nodes, T history steps, P points, H ``hidden``, G parameter sets.
+Shape letters: N nodes, T history steps, P points, H ``hidden``.
 """
 
 from __future__ import annotations
+
+import functools
 
 import chex
 import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax.model.layers import MLP, Conv1D, per_type, select_by_type
+from hdgt_jax.model.layers import MLP
 from hdgt_jax.types import LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
@@ -36,55 +42,39 @@ class ResidualBlock1D(nn.Module):
     @nn.compact
     def __call__(self, x: chex.Array) -> chex.Array:
         """x: [N, T, C] -> [N, ceil(T / stride), features]."""
-        y = Conv1D(self.features, 3, self.stride, name="conv_0")(x)
+        conv = functools.partial(nn.Conv, self.features, padding="SAME")
+        y = conv((3,), strides=(self.stride,), name="conv_0")(x)
         y = nn.relu(nn.LayerNorm(name="norm_0")(y))
-        y = Conv1D(self.features, 3, 1, name="conv_1")(y)
-        y = nn.LayerNorm(name="norm_1")(y)
+        y = nn.LayerNorm(name="norm_1")(conv((3,), name="conv_1")(y))
         if self.stride != 1 or x.shape[-1] != self.features:
-            x = Conv1D(self.features, 1, self.stride, use_bias=False, name="shortcut")(x)
+            x = conv((1,), strides=(self.stride,), use_bias=False, name="shortcut")(x)
             x = nn.LayerNorm(name="shortcut_norm")(x)
         return nn.relu(x + y)
 
 
-class HistoryCNN(nn.Module):
-    """The agent temporal encoder: 3 stages x 2 residual blocks, then max over time."""
+class AgentEncoder(nn.Module):
+    """The agent temporal encoder: 3 stages x 2 residual blocks, max over time, plus an
+    agent-type embedding (the sub-type, like the map elements' sub-type embeddings).
+
+    Attributes:
+      hidden: output width H.
+      num_agent_types: size of the type embedding table.
+    """
 
     hidden: int
+    num_agent_types: int
 
     @nn.compact
-    def __call__(self, hist: chex.Array) -> chex.Array:
-        """hist: [N, T, C] per-step features -> [N, hidden]."""
+    def __call__(self, hist: chex.Array, agent_type: chex.Array) -> chex.Array:
+        """hist: float [A, T, 9] per-step features; agent_type: int [A] -> [A, H]."""
         widths = (max(self.hidden // 4, 1), max(self.hidden // 2, 1), self.hidden)
         x = hist
         for stage, width in enumerate(widths):
             for block in range(2):
                 stride = 2 if stage > 0 and block == 0 else 1
                 x = ResidualBlock1D(width, stride, name=f"stage{stage}_block{block}")(x)
-        return jnp.max(x, axis=-2)
-
-
-class AgentEncoder(nn.Module):
-    """Per-agent-type history CNN plus an agent-type embedding.
-
-    The embedding keeps the type visible to later layers when all agent types share one
-    CNN (``num_types == 1``).
-
-    Attributes:
-      hidden: output width H.
-      num_types: parameter sets of the CNN (one per ``AgentType``, or 1 to share).
-      num_agent_types: size of the type embedding table.
-    """
-
-    hidden: int
-    num_types: int
-    num_agent_types: int
-
-    @nn.compact
-    def __call__(self, hist: chex.Array, agent_type: chex.Array) -> chex.Array:
-        """hist: float [A, T, 9]; agent_type: int [A] -> [A, H]."""
-        stacked = per_type(HistoryCNN, self.num_types)(self.hidden, name="history_cnn")(hist)
-        x = select_by_type(stacked, jnp.minimum(agent_type, self.num_types - 1))
-        return x + nn.Embed(self.num_agent_types, self.hidden, name="type_embed")(agent_type)
+        embed = nn.Embed(self.num_agent_types, self.hidden, name="type_embed")
+        return jnp.max(x, axis=-2) + embed(agent_type)
 
 
 def _unit(v: chex.Array) -> chex.Array:
@@ -175,24 +165,18 @@ class ViewShift(nn.Module):
 
     The first layer's source part is a per-node matmul (``project``), gathered onto the
     edge slots by the caller; only the 4-wide pose part and the second layer run per slot.
-
-    Attributes:
-      hidden: H.
-      num_subtypes: parameter sets of the source-node part (one per agent type for agent
-        sources, 1 otherwise).
     """
 
     hidden: int
-    num_subtypes: int = 1
 
     def setup(self):
-        self.node_in = per_type(nn.Dense, self.num_subtypes)(self.hidden, use_bias=False)
+        self.node_in = nn.Dense(self.hidden, use_bias=False)
         self.pose_in = nn.Dense(self.hidden)
         self.out = nn.Dense(self.hidden)
 
-    def project(self, u0: chex.Array, subtype: chex.Array) -> chex.Array:
-        """u0: [N_src, H]; subtype: int [N_src] -> source part of the first layer [N_src, H]."""
-        return select_by_type(self.node_in(u0), jnp.minimum(subtype, self.num_subtypes - 1))
+    def project(self, u0: chex.Array) -> chex.Array:
+        """u0: [N_src, H] -> source part of the first layer [N_src, H]."""
+        return self.node_in(u0)
 
     def __call__(self, src_part: chex.Array, pose: chex.Array) -> chex.Array:
         """src_part: [N_dst, K, H] gathered ``project`` rows; pose: [N_dst, K, 4] -> e0."""

@@ -156,7 +156,7 @@ class HDGT(nn.Module):
             )
         graph = jax.tree.map(jnp.asarray, graph)
         fixed = self.frame == "fixed"
-        subtypes = NUM_AGENT_TYPES if self.heterogeneous else 1
+        head_types = NUM_AGENT_TYPES if self.heterogeneous else 1
         relations = build_relations(self.use_map, self.heterogeneous, self.merge_lane_edges)
 
         if fixed:
@@ -164,7 +164,7 @@ class HDGT(nn.Module):
         else:
             hist, lane_points, sign_points = graph.agent_hist, graph.lane_points, graph.sign_points
         nodes = {
-            "agent": AgentEncoder(self.hidden, subtypes, NUM_AGENT_TYPES, name="agent_encoder")(
+            "agent": AgentEncoder(self.hidden, NUM_AGENT_TYPES, name="agent_encoder")(
                 hist, graph.agent_type
             )
         }
@@ -179,22 +179,26 @@ class HDGT(nn.Module):
             node_masks["lane"] = graph.lane_mask
             node_masks["sign"] = graph.sign_mask
         inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
-        edges = self._view_shift(nodes, graph.agent_type, relations, inputs, subtypes)
+        edges = self._view_shift(nodes, relations, inputs)
 
-        for i in range(self.num_layers):
-            nodes, edges = HDGTLayer(
-                self.hidden,
-                self.num_heads,
-                self.aggregator,
-                relations,
-                self.heterogeneous,
-                last=i == self.num_layers - 1,
-                name=f"layer_{i}",
-            )(nodes, edges, inputs)
+        layer_args = (self.hidden, self.num_heads, self.aggregator, relations, self.heterogeneous)
+        carry = (nodes, edges)
+        if self.num_layers > 1:
+            # The layers before the last are identical: one scanned layer with stacked
+            # parameters compiles once instead of num_layers - 1 times.
+            stack = nn.scan(
+                HDGTLayer,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=nn.broadcast,
+                length=self.num_layers - 1,
+            )
+            carry, _ = stack(*layer_args, last=False, name="layers")(carry, inputs)
+        (nodes, _), _ = HDGTLayer(*layer_args, last=True, name="last_layer")(carry, inputs)
 
         agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
         traj, logits = TypedHeads(
-            self.hidden, self.num_modes, self.num_future, subtypes, name="heads"
+            self.hidden, self.num_modes, self.num_future, head_types, name="heads"
         )(agent, graph.agent_type)
         if fixed:
             ref = graph.agent_ref[jnp.argmax(graph.agent_is_target)]
@@ -204,23 +208,16 @@ class HDGT(nn.Module):
     def _view_shift(
         self,
         nodes: dict[str, chex.Array],
-        agent_type: chex.Array,
         relations: tuple[Relation, ...],
         inputs: dict[str, RelationInputs],
-        subtypes: int,
     ) -> dict[str, chex.Array]:
         """Initial edge features e0 of every relation: relation name -> [N_dst, K, H]."""
         group = (lambda s: s) if self.heterogeneous else (lambda s: SHARED)
-        units = {}
-        for s in nodes:
-            if group(s) not in units:
-                n_sub = subtypes if s == "agent" else 1
-                units[group(s)] = ViewShift(self.hidden, n_sub, name=f"view_shift_{group(s)}")
-        sub = {"agent": agent_type}
-        projected = {
-            s: units[group(s)].project(x, sub.get(s, jnp.zeros(x.shape[:1], jnp.int32)))
-            for s, x in nodes.items()
+        units = {
+            g: ViewShift(self.hidden, name=f"view_shift_{g}")
+            for g in dict.fromkeys(group(s) for s in nodes)
         }
+        projected = {s: units[group(s)].project(x) for s, x in nodes.items()}
         edges = {}
         for r in relations:
             (unit_name,) = {group(s) for s in r.sources}

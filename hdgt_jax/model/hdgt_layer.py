@@ -219,15 +219,20 @@ class HDGTLayer(nn.Module):
     @nn.compact
     def __call__(
         self,
-        nodes: Mapping[str, chex.Array],
-        edges: Mapping[str, chex.Array],
+        carry: tuple[Mapping[str, chex.Array], Mapping[str, chex.Array]],
         inputs: Mapping[str, RelationInputs],
-    ) -> tuple[dict[str, chex.Array], dict[str, chex.Array]]:
-        """nodes: type -> [N, H]; edges, inputs: relation name -> [N_dst, K, H] / inputs.
+    ) -> tuple[tuple[dict[str, chex.Array], dict[str, chex.Array]], None]:
+        """Updates ``carry = (nodes, edges)``; ``(carry, x) -> (carry, None)`` as nn.scan wants.
 
-        Returns the updated nodes (only "agent" in the last layer) and edges (none in the
-        last layer).
+        Args:
+          carry: nodes (node type -> [N, H]) and edges (relation name -> [N_dst, K, H]).
+          inputs: relation name -> its masks, DeltaPoses and source indices.
+
+        Returns:
+          ((nodes, edges), None): the updated nodes (only "agent" in the last layer) and
+          edges (none in the last layer).
         """
+        nodes, edges = carry
         node_group = (lambda t: t) if self.heterogeneous else (lambda t: SHARED)
         relations = [r for r in self.relations if not self.last or r.dst == "agent"]
         # Without an edge update only destinations read the normalised features.
@@ -267,4 +272,4 @@ class HDGTLayer(nn.Module):
             for g in dict.fromkeys(node_group(t) for t in aggs)
         }
         new_nodes = {t: updates[node_group(t)](nodes[t], a) for t, a in aggs.items()}
-        return new_nodes, new_edges
+        return (new_nodes, new_edges), None

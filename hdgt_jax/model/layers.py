@@ -1,6 +1,6 @@
-"""Generic building blocks: MLPs, a 1-D convolution, and per-type parameter sets.
+"""Generic building blocks: MLPs and per-type parameter sets.
 
-Shape letters: N rows (nodes or slots), T time steps, C channels, G parameter groups.
+Shape letters: N rows (nodes or slots), G parameter sets.
 """
 
 from __future__ import annotations
@@ -28,40 +28,6 @@ class MLP(nn.Module):
             if i < len(self.features) - 1:
                 x = nn.relu(x)
         return x
-
-
-class Conv1D(nn.Module):
-    """'SAME'-padded 1-D convolution over the second-to-last axis, as im2col + one matmul.
-
-    Written as a Dense over stacked shifted copies so that stacking parameter sets with
-    ``per_type`` turns into one batched matmul rather than a grouped convolution.
-
-    Attributes:
-      features: output channels.
-      kernel_size: odd window length.
-      stride: output step; the output has ``ceil(T / stride)`` steps.
-      use_bias: add a bias.
-    """
-
-    features: int
-    kernel_size: int = 3
-    stride: int = 1
-    use_bias: bool = True
-
-    @nn.compact
-    def __call__(self, x: chex.Array) -> chex.Array:
-        """x: [..., T, C] -> [..., ceil(T / stride), features]."""
-        if self.kernel_size % 2 != 1:
-            raise ValueError(f"Conv1D.kernel_size must be odd, got {self.kernel_size}")
-        steps = x.shape[-2]
-        half = self.kernel_size // 2
-        padded = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(half, half), (0, 0)])
-        cols = jnp.concatenate(
-            [padded[..., i : i + steps, :] for i in range(self.kernel_size)], axis=-1
-        )
-        return nn.Dense(self.features, use_bias=self.use_bias, name="kernel")(
-            cols[..., :: self.stride, :]
-        )
 
 
 def per_type(module_cls: type[nn.Module], num_types: int) -> type[nn.Module]:
