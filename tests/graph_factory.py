@@ -26,6 +26,7 @@ from hdgt_jax.types import (
     LightState,
     SceneGraph,
     SignType,
+    collate,
 )
 
 DEFAULT_SLOTS: Mapping[str, int] = {
@@ -268,7 +269,12 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
 
 def random_graph(seed: int, sizes: Sizes = Sizes()) -> SceneGraph:
     """``to_graph(random_scene(seed, sizes))``."""
-    return to_graph(random_scene(seed, sizes))
+    return to_graph(random_scene(seed, sizes), scene_index=seed)
+
+
+def random_batch(seeds, sizes: Sizes = Sizes()) -> SceneGraph:
+    """A ``Batch`` of ``random_graph(seed, sizes)`` for every seed (numpy)."""
+    return collate([random_graph(s, sizes) for s in seeds])
 
 
 _NODE_FIELDS = {

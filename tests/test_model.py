@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model.hdgt import HDGT
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
-from hdgt_jax.types import EDGE_TYPES, AgentType, collate
+from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()
@@ -57,6 +57,23 @@ def assert_close(got, expected, rtol):
     """Relative tolerance against the output scale (outputs cross zero)."""
     scale = np.abs(expected).max()
     np.testing.assert_allclose(got, expected, rtol=rtol, atol=rtol * scale)
+
+
+def test_factory_graphs_are_valid():
+    graph = gf.random_graph(0, SIZES)
+    perms = {t: np.random.default_rng(1).permutation(SIZES.count(t)[1]) for t in NODE_TYPES}
+    variants = [graph, gf.pad_graph(graph, 2, 2, 2, 2), gf.permute_graph(graph, perms, 3)]
+    for g in variants:
+        g.validate()
+        for name, es in g.edges.items():
+            et = EdgeType(name)
+            src_real = np.asarray(g.node_mask(et.src))[es.src]
+            assert np.all(src_real[es.mask]), name
+            assert not np.any(es.mask[~np.asarray(g.node_mask(et.dst))]), name
+    # The graphs exercise padded slots and destinations without any real in-edge.
+    lane2agent = graph.edges["lane2agent"].mask[graph.agent_mask]
+    assert not lane2agent.all() and not lane2agent.any(1).all()
+    gf.random_batch([0, 1], SIZES).validate()
 
 
 @pytest.mark.parametrize("switch", list(SWITCHES))

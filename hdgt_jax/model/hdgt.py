@@ -1,7 +1,12 @@
 """HDGT: encoders -> ViewShift -> ``num_layers`` HDGT layers -> per-type heads, for one scene.
 
 The module reads one ``SceneGraph`` without a batch axis; batches are handled by
-``jax.vmap`` over the module's apply. Ablation switches (paper Sec. 4.5-4.6):
+``jax.vmap`` over the module's apply. Parameter tree: ``agent_encoder``, ``lane_encoder``,
+``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layers`` (the first num_layers - 1
+layers, scanned, every leaf with a leading axis of that length), ``last_layer`` (agent
+updates only), ``out_norm`` and ``heads`` (leading axis: one set per ``AgentType``).
+
+Ablation switches (paper Sec. 4.5-4.6):
 
 * ``frame="fixed"``: the "Fixed Reference" strategy. Every node's input is re-expressed in
   the frame of the scene's first target agent, every DeltaPose becomes the identity (all
