@@ -12,6 +12,9 @@ from hdgt_jax import experiment
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
+_DISTRIBUTED = flags.DEFINE_bool(
+    "distributed", False, "Call jax.distributed.initialize() first (multi-host runs)."
+)
 _SPLIT = flags.DEFINE_enum("split", "val", ["train", "val", "test"], "Split to evaluate.")
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Configuration file (default: the run's config.json).", lock_config=True
@@ -25,6 +28,10 @@ def main(argv):
     if not flags.FLAGS["verbosity"].present:
         # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
         logging.set_verbosity(logging.WARNING)
+    if _DISTRIBUTED.value:
+        import jax
+
+        jax.distributed.initialize()
     config = _CONFIG.value
     if config is None:
         config = experiment.load_run_config(_WORKDIR.value)

@@ -23,7 +23,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.synthetic = ml_collections.ConfigDict(dict(max_agents=16, max_targets=4))
     config.data.data_dir = ""  # root of the dataset files (file-based datasets only)
     config.data.cache_dir = ""  # preprocessed graphs; "" = WORKDIR/cache
-    config.data.num_train_scenes = 1024
+    config.data.num_train_scenes = 1536
     config.data.num_val_scenes = 128
     config.data.num_test_scenes = 128
     config.data.shard_size = 256  # scenes per cache shard
@@ -39,6 +39,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.max_in_edges.sign2agent = 4
     config.data.max_in_edges.agent2lane = 4
     config.data.max_in_edges.agent2sign = 4
+    # Lane-lane relations are sparse: a lane piece has about one successor / predecessor.
+    config.data.max_in_edges.lane_next = 2
+    config.data.max_in_edges.lane_prev = 2
+    config.data.max_in_edges.lane_left = 1
+    config.data.max_in_edges.lane_right = 1
     # Adaptive radius buffers per agent type, m (paper Sec. 4.1.3).
     config.data.radius_buffer_m = ml_collections.ConfigDict(
         dict(vehicle=30.0, pedestrian=10.0, cyclist=20.0, other=10.0)
@@ -64,13 +69,13 @@ def get_config() -> ml_collections.ConfigDict:
     config.optim.clip_norm = 10.0
 
     config.train = ml_collections.ConfigDict()
-    config.train.batch_size = 32  # global batch; a multiple of the device count
-    config.train.num_epochs = 20
+    config.train.batch_size = 16  # global batch; a multiple of the device count
+    config.train.num_epochs = 16
     config.train.num_steps = -1  # > 0 overrides num_epochs
     config.train.eval_batch_size = 32
-    config.train.log_every = 20
-    config.train.eval_every = 160
-    config.train.checkpoint_every = 160
+    config.train.log_every = 32
+    config.train.eval_every = 192
+    config.train.checkpoint_every = 384
     config.train.keep_checkpoints = 3
     config.train.num_eval_plot_scenes = 3
     config.train.prefetch = 2  # batches prepared ahead by the background thread

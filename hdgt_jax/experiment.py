@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import tqdm
+from jax.experimental import multihost_utils
 
 from hdgt_jax import metrics as metrics_lib
 from hdgt_jax import training, viz
@@ -448,7 +449,7 @@ class _Loop:
             desc=f"val @ {step}",
             progress=self.chief,
         )
-        if self.chief and train.num_eval_plot_scenes > 0:
+        if train.num_eval_plot_scenes > 0:
             self._plot_predictions(state.params, step)
         return result
 
@@ -457,7 +458,12 @@ class _Loop:
         size = self.config.train.eval_batch_size
         indices = np.concatenate([np.arange(num), np.full(max(size - num, 0), -1)])[:size]
         host = self.val_split.batch(indices)
-        pred = jax.device_get(self.predict(params, pipeline.shard_batch(host, self.mesh)))
+        local = self.val_split.batch(
+            pipeline.process_slice(indices, jax.process_index(), jax.process_count())
+        )
+        pred = gather(self.predict(params, pipeline.shard_batch(local, self.mesh)))
+        if not self.chief:
+            return
         os.makedirs(os.path.join(self.workdir, "plots"), exist_ok=True)
         for i in range(num):
             scene = jax.tree.map(lambda x, i=i: x[i], host)
@@ -601,13 +607,9 @@ def evaluate(
         acc = eval_step(params, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
         rows.append(
-            _target_rows(
-                next(host_batches), jax.device_get(predict(params, batch)), cached.scene_ids
-            )
+            _target_rows(next(host_batches), gather(predict(params, batch)), cached.scene_ids)
         )
     result = finalize(accumulated)
-    print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
-
     out = {
         **result["overall"],
         **{k: v for k, v in result.items() if k != "overall"},
@@ -615,14 +617,23 @@ def evaluate(
         "checkpoint": str(checkpoint),
         "step": int(step),
     }
-    eval_dir = os.path.join(workdir, "eval")
-    os.makedirs(eval_dir, exist_ok=True)
-    stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
-    with open(stem + ".json", "w") as f:
-        json.dump(_json_safe(out), f, indent=2, allow_nan=False)
-    np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
-    print(f"wrote {stem}.json and {stem}.npz")
+    if jax.process_index() == 0:
+        print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
+        eval_dir = os.path.join(workdir, "eval")
+        os.makedirs(eval_dir, exist_ok=True)
+        stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
+        with open(stem + ".json", "w") as f:
+            json.dump(_json_safe(out), f, indent=2, allow_nan=False)
+        np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+        print(f"wrote {stem}.json and {stem}.npz")
     return out
+
+
+def gather(tree: Any) -> Any:
+    """Host numpy copies of (possibly multi-host) global arrays, on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def _target_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -86,7 +86,9 @@ def plot_curves(
     as dashed lines) and the learning rate, against the step."""
     fig = Figure(figsize=(15, 4))
     axes = fig.subplots(1, 3)
-    loss_keys = sorted({k for r in rows for k in r if k.startswith("train/loss")})
+    loss_keys = sorted(
+        {k for r in rows for k in r if k.startswith("train/") and k.endswith("loss")}
+    )
     _plot_series(axes[0], rows, loss_keys, log=True)
     axes[0].set_title("training loss")
     val_keys = [

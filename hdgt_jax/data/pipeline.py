@@ -434,8 +434,9 @@ def epoch_order(
     return np.concatenate([order, np.full(total - num_scenes, -1)]).reshape(-1, batch_size)
 
 
-def _process_slice(indices: np.ndarray, process_index: int, process_count: int) -> np.ndarray:
-    """This process's contiguous part of a global batch (multi-host data loading)."""
+def process_slice(indices: np.ndarray, process_index: int, process_count: int) -> np.ndarray:
+    """This process's contiguous part of the global batch ``indices [..., B]`` (multi-host
+    data loading: process p feeds the p-th block of devices)."""
     per_process = indices.shape[-1] // process_count
     return indices[..., process_index * per_process : (process_index + 1) * per_process]
 
@@ -462,7 +463,7 @@ def train_batches(
         epoch, first = divmod(step, per_epoch)
         order = epoch_order(len(split), batch_size, epoch=epoch, seed=seed)
         for row in order[first:]:
-            yield step, split.batch(_process_slice(row, process_index, process_count))
+            yield step, split.batch(process_slice(row, process_index, process_count))
             step += 1
 
 
@@ -478,7 +479,7 @@ def eval_batches(
     _check_divisible(batch_size, process_count, "processes")
     order = epoch_order(len(split), batch_size, epoch=0, seed=0, shuffle=False)
     for row in order[:limit]:
-        yield split.batch(_process_slice(row, process_index, process_count))
+        yield split.batch(process_slice(row, process_index, process_count))
 
 
 def _check_divisible(batch_size: int, count: int, what: str) -> None:
