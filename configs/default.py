@@ -82,5 +82,5 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.agent_drop_rate = 0.1  # agent-drop augmentation (non-target agents)
     config.train.cls_weight = 0.1  # weight of the mode-classification loss
     config.train.miss_threshold_m = 2.0  # miss rate: final displacement above this
-    config.train.debug_nan_at_step = -1  # >= 0: poison that step's batch (tests the NaN stop)
+    config.train.debug_nan_at_step = -1  # > 0: NaN inputs for that step (tests the NaN stop)
     return config

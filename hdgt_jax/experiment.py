@@ -162,6 +162,20 @@ def check_resume_config(workdir: str, config: ml_collections.ConfigDict) -> None
         )
 
 
+def _check_eval_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Refuses to evaluate the run's checkpoints with a different model (a clear error instead
+    of orbax's shape mismatch); data and training fields may differ."""
+    if not os.path.exists(os.path.join(workdir, CONFIG_FILE)):
+        return
+    saved = load_run_config(workdir).to_dict()
+    diffs = [d for d in config_differences(saved, config.to_dict()) if d.startswith("model.")]
+    if diffs:
+        raise ValueError(
+            f"the run in {workdir!r} was trained with another model than the given config: "
+            f"{'; '.join(diffs)}. Evaluate without --config to use its {CONFIG_FILE}"
+        )
+
+
 def _write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
     with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
         json.dump(config.to_dict(), f, indent=2, sort_keys=True)
@@ -221,7 +235,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
     if resuming:
         check_resume_config(workdir, config)
     mesh = pipeline.make_mesh()
-    _check_batch_sizes(config.train, mesh)
+    _check_train_config(config.train, mesh)
 
     train_source, train_split = load_split(config, workdir, "train", progress=chief)
     _, val_split = load_split(config, workdir, "val", progress=chief)
@@ -303,7 +317,10 @@ def _abstract_state(model: HDGT, sample: Batch, tx: Any, mesh: jax.sharding.Mesh
     )
 
 
-def _check_batch_sizes(train: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
+def _check_train_config(train: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
+    for name in ("log_every", "eval_every", "checkpoint_every"):
+        if train[name] < 1:
+            raise ValueError(f"train.{name} must be >= 1, got {train[name]}")
     devices = mesh.devices.size
     for name in ("batch_size", "eval_batch_size"):
         value = train[name]
@@ -355,7 +372,8 @@ class _Loop:
             dynamic_ncols=True,
         )
         transform = lambda item: (item[0], self._to_device(item[0], item[1]))
-        with pipeline.Prefetcher(batches, size=train.prefetch, transform=transform) as feed:
+        feed = pipeline.Prefetcher(batches, size=train.prefetch, transform=transform)
+        with feed, bar:
             step = start_step
             for batch_step, batch in feed:
                 if batch_step >= total:
@@ -407,11 +425,10 @@ class _Loop:
                     )
                 if log or evaluate or save:  # exclude evaluation and saving from scenes/s
                     tic, timed_steps = time.perf_counter(), 0
-        bar.close()
         return state
 
     def _to_device(self, step: int, batch: Batch) -> Batch:
-        if step == self.config.train.debug_nan_at_step:
+        if step + 1 == self.config.train.debug_nan_at_step:  # the batch of update `step + 1`
             batch = poison_batch(batch)
         return pipeline.shard_batch(batch, self.mesh)
 
@@ -574,6 +591,7 @@ def evaluate(
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
+    _check_eval_config(workdir, config)
     ckpts = Checkpoints(
         os.path.join(workdir, "checkpoints"),
         keep=config.train.keep_checkpoints,
@@ -583,7 +601,7 @@ def evaluate(
     del manager
     source, cached = load_split(config, workdir, split, progress=progress)
     mesh = pipeline.make_mesh()
-    _check_batch_sizes(config.train, mesh)
+    _check_train_config(config.train, mesh)
     model = make_model(config.model, source.num_future)
     # The optimizer only shapes the restore target; its hyper-parameters do not matter here.
     tx, _ = training.make_optimizer(

@@ -171,7 +171,7 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(trained, tmp
         f"--workdir={run}",
         "--config=configs/tiny.py",
         f"--config.data.cache_dir={workdir}/cache",
-        "--config.train.debug_nan_at_step=5",
+        "--config.train.debug_nan_at_step=6",
         "--config.train.checkpoint_every=2",
     ]
     result = _run("train.py", *args, cache=cache)
@@ -193,4 +193,19 @@ def test_missing_or_empty_data_dir_is_a_clear_error(tmp_path, make_dir):
     config.data.data_dir = str(data_dir)
     reason = "is empty" if make_dir else "does not exist"
     with pytest.raises(ValueError, match=f"data.data_dir '{data_dir}'.*{reason}"):
+        experiment.train_and_evaluate(config, str(tmp_path / "run"))
+
+
+def test_evaluate_refuses_another_model(trained):
+    workdir, _, _ = trained
+    config = tiny.get_config()
+    config.model.num_modes = 4
+    with pytest.raises(ValueError, match="model.num_modes: 3 -> 4"):
+        experiment.evaluate(config, str(workdir))
+
+
+def test_interval_fields_are_checked(tmp_path):
+    config = tiny.get_config()
+    config.train.eval_every = 0
+    with pytest.raises(ValueError, match="train.eval_every must be >= 1, got 0"):
         experiment.train_and_evaluate(config, str(tmp_path / "run"))
