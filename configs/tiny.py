@@ -28,7 +28,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.eval_batch_size = 4
     config.train.num_steps = 8
     config.train.log_every = 2
-    config.train.eval_every = 4
+    config.train.eval_every = 2
     config.train.checkpoint_every = 4
     config.train.num_eval_plot_scenes = 2
     return config

@@ -231,6 +231,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
         keep=config.train.keep_checkpoints,
         best_metric=BEST_METRIC,
     )
+    try:
+        return _train(config, workdir, ckpts, chief)
+    finally:
+        ckpts.wait()
+        ckpts.close()
+
+
+def _train(config: ml_collections.ConfigDict, workdir: str, ckpts: Checkpoints, chief: bool) -> Any:
     resuming = ckpts.latest_step() is not None
     if resuming:
         check_resume_config(workdir, config)
@@ -297,12 +305,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
         baseline=baseline,
     )
     try:
-        state = loop.run(state, train_step, train_split, start_step)
+        return loop.run(state, train_step, train_split, start_step)
     finally:
-        ckpts.wait()
-        ckpts.close()
         writer.close()
-    return state
 
 
 def _abstract_state(model: HDGT, sample: Batch, tx: Any, mesh: jax.sharding.Mesh) -> Any:
@@ -415,8 +420,8 @@ class _Loop:
                     bar.write(f"step {step}: val " + _format_overall(val))
                 if row:
                     self.writer.write(step, _without_empty_groups(row))
-                if save:
-                    self._save(state, step, val)
+                if save or val is not None:
+                    self._save(state, step, val, periodic=save)
                 if evaluate and self.chief:
                     plot_curves(
                         self.writer.rows,
@@ -494,16 +499,17 @@ class _Loop:
                 title=f"{scene_id} (val) at step {step}",
             )
 
-    def _save(self, state: Any, step: int, val: dict[str, Any] | None) -> None:
+    def _save(self, state: Any, step: int, val: dict[str, Any] | None, *, periodic: bool) -> None:
+        """A periodic checkpoint (if ``periodic``) and a best one (if ``val`` improves)."""
         epoch, index = divmod(step, self.sched.steps_per_epoch)
         extra = {
             "step": step,
             "epoch": epoch,
             "index_in_epoch": index,
             "rng": np.asarray(jax.random.key_data(self.train_rng)).tolist(),
-            "val": val,
+            "val": _json_safe(val),
         }
-        if step not in self.ckpts.periodic.all_steps():
+        if periodic and step not in self.ckpts.periodic.all_steps():
             self.ckpts.save(step, state, extra)
         if val is not None:
             self.ckpts.save_if_best(step, state, extra, val["overall"])

@@ -26,7 +26,7 @@ from hdgt_jax import experiment
 from hdgt_jax.data import pipeline
 
 REPO = Path(__file__).resolve().parents[1]
-STEPS = 8  # tiny: num_steps 8, log every 2, evaluate and checkpoint every 4
+STEPS = 8  # tiny: num_steps 8, log and evaluate every 2, checkpoint every 4
 
 
 def _run(script: str, *args: str, cache: Path) -> subprocess.CompletedProcess:
@@ -80,7 +80,7 @@ def test_training_writes_config_metrics_tensorboard_plots_and_checkpoints(traine
     for row in rows[1:]:
         for key in ("loss", "reg_loss", "cls_loss", "lr", "grad_norm", "scenes_per_s", "minADE"):
             assert f"train/{key}" in row, (key, row)
-    for row in (rows[2], rows[4]):
+    for row in rows[1:]:
         assert {f"val/overall/{m}" for m in ("minADE", "minFDE", "MR", "brier_minFDE")} <= set(row)
         assert "val/vehicle/minADE" in row
     for row in rows:
@@ -91,11 +91,13 @@ def test_training_writes_config_metrics_tensorboard_plots_and_checkpoints(traine
     events = list((workdir / "tensorboard").glob("events.out.tfevents.*"))
     assert events and events[0].stat().st_size > 1000
     assert (workdir / "plots" / "curves.png").stat().st_size > 10_000
-    for step in (4, 8):
+    for step in (2, 4, 6, 8):
         plots = list((workdir / "plots").glob(f"pred_{step}_*.png"))
         assert len(plots) == tiny.get_config().train.num_eval_plot_scenes
     assert _steps(workdir) == [4, 8]
-    assert len(_steps(workdir, "best")) == 1
+    # The best checkpoint is the evaluation with the lowest minFDE, checkpoint step or not.
+    best = min(rows[1:], key=lambda r: r["val/overall/minFDE"])["step"]
+    assert _steps(workdir, "best") == [best]
     for leaf in jax.tree.leaves(_state(workdir, STEPS)["params"]):
         assert np.isfinite(leaf).all()
 

@@ -576,5 +576,15 @@ def shard_batch(batch: Batch, mesh: Mesh) -> Batch:
 
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
-    """Places a pytree (train state, parameters) fully replicated on the mesh."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    """Places a pytree of arrays (train state, parameters) fully replicated on the mesh.
+
+    Built from a host copy on every process, so it also works when the mesh spans hosts
+    (each process must pass the same values, e.g. an initialisation from the same key).
+    """
+    sharding = NamedSharding(mesh, PartitionSpec())
+
+    def place(x):
+        host = np.asarray(jax.device_get(x))
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(place, tree)
