@@ -32,8 +32,9 @@ SWITCHES = {
     "fixed_frame": {"frame": "fixed"},
     "no_map": {"use_map": False},
     "homogeneous": {"heterogeneous": False},
-    "merged_lane_edges": {"merge_lane_edges": True},
-    "gcn": {"aggregator": "gcn"},
+    # Two switches that touch different code (slot concatenation, aggregation) share one
+    # model, which saves a compilation.
+    "merged_lanes_gcn": {"merge_lane_edges": True, "aggregator": "gcn"},
 }
 
 
@@ -92,32 +93,27 @@ def test_switches_change_the_parameter_tree():
 
     default = tree("default")
     assert {f"rel_{e}" for e in ("agent2agent", "lane_next", "sign2agent")} <= set(
-        default["layers"]
+        default["layer_0"]
     )
     # The last layer updates agents only: no lane/sign node update, no edge update.
-    assert set(default["last_layer"]) == {
+    assert set(default["layer_1"]) == {
         "norm_agent",
         "node_agent",
         "rel_agent2agent",
         "rel_lane2agent",
         "rel_sign2agent",
     }
-    assert "edge_out" not in default["last_layer"]["rel_agent2agent"]
+    assert "edge_out" not in default["layer_1"]["rel_agent2agent"]
     no_map = tree("no_map")
     assert "lane_encoder" not in no_map and "sign_encoder" not in no_map
-    assert set(no_map["layers"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
-    merged = tree("merged_lane_edges")["layers"]
+    assert set(no_map["layer_0"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
+    merged = tree("merged_lanes_gcn")["layer_0"]
     assert "rel_lane2lane" in merged and "rel_lane_next" not in merged
     homogeneous = tree("homogeneous")
-    assert set(homogeneous["layers"]) == {"norm_shared", "node_shared", "rel_shared"}
+    assert set(homogeneous["layer_0"]) == {"norm_shared", "node_shared", "rel_shared"}
     assert homogeneous["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == 1
     assert default["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == len(AgentType)
-    assert "query" not in tree("gcn")["layers"]["rel_agent2agent"]
-    # The layers before the last are one scanned layer with stacked parameters.
-    deep = HDGT(**{**BASE, "num_layers": 4})
-    shapes = jax.eval_shape(deep.init, jax.random.key(0), gf.random_graph(0, SIZES))["params"]
-    kernel = shapes["layers"]["rel_lane2agent"]["edge_out"]["kernel"]
-    assert kernel.shape == (3, BASE["hidden"], BASE["hidden"])
+    assert "query" not in merged["rel_agent2agent"]
 
 
 def test_jit_matches_no_jit():
@@ -184,7 +180,7 @@ def test_permuting_nodes_and_slots_permutes_outputs(seed):
     assert_close(logits_p[real], logits[perms["agent"]][real], 1e-5)
 
 
-@pytest.mark.parametrize("switch", ["default", "homogeneous"])
+@pytest.mark.parametrize("switch", ["default", "merged_lanes_gcn"])
 def test_padding_changes_no_real_output(switch):
     graph = gf.random_graph(5, SIZES)
     padded = gf.pad_graph(graph, agents=2, lanes=3, signs=2, slots=2, seed=6)
@@ -223,13 +219,14 @@ def test_gradients_finite_and_zero_for_padding_only_parameters():
     model, _ = model_and_params("default")
     params = gf.random_params(model, graph, seed=4)
 
-    def loss(p):
-        traj, logits = model.apply(p, graph)
+    def loss(p, g):
+        traj, logits = model.apply(p, g)
         return winner_take_all_loss(
-            traj, logits, graph.agent_future, graph.agent_future_mask, graph.agent_is_target
+            traj, logits, g.agent_future, g.agent_future_mask, g.agent_is_target
         )["loss"]
 
-    grads = jax.jit(jax.grad(loss))(params)["params"]
+    # The graph is an argument, not a closed-over constant XLA would try to fold.
+    grads = jax.jit(jax.grad(loss))(params, graph)["params"]
     chex.assert_tree_all_finite(grads)
 
     def all_zero(tree):
@@ -238,10 +235,10 @@ def test_gradients_finite_and_zero_for_padding_only_parameters():
     assert not all_zero(grads["lane_encoder"])
     assert all_zero(grads["sign_encoder"])
     assert all_zero(grads["view_shift_sign"])
-    for layer in ("layers", "last_layer"):
+    for layer in ("layer_0", "layer_1"):
         assert all_zero(grads[layer]["rel_sign2agent"])
-    assert all_zero(grads["layers"]["rel_agent2sign"])
-    assert all_zero(grads["layers"]["node_sign"])
+    assert all_zero(grads["layer_0"]["rel_agent2sign"])
+    assert all_zero(grads["layer_0"]["node_sign"])
     # Per-type parameter sets of types that only padded agents have.
     unused = slice(int(AgentType.CYCLIST), None)
     assert all_zero(jax.tree.map(lambda x: x[unused], grads["heads"]))

@@ -2,9 +2,9 @@
 
 The module reads one ``SceneGraph`` without a batch axis; batches are handled by
 ``jax.vmap`` over the module's apply. Parameter tree: ``agent_encoder``, ``lane_encoder``,
-``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layers`` (the first num_layers - 1
-layers, scanned, every leaf with a leading axis of that length), ``last_layer`` (agent
-updates only), ``out_norm`` and ``heads`` (leading axis: one set per ``AgentType``).
+``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layer_0`` .. ``layer_{L-1}`` (the
+last one updates agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set
+per ``AgentType``).
 
 Ablation switches (paper Sec. 4.5-4.6):
 
@@ -186,20 +186,16 @@ class HDGT(nn.Module):
         inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
         edges = self._view_shift(nodes, relations, inputs)
 
-        layer_args = (self.hidden, self.num_heads, self.aggregator, relations, self.heterogeneous)
-        carry = (nodes, edges)
-        if self.num_layers > 1:
-            # The layers before the last are identical: one scanned layer with stacked
-            # parameters compiles once instead of num_layers - 1 times.
-            stack = nn.scan(
-                HDGTLayer,
-                variable_axes={"params": 0},
-                split_rngs={"params": True},
-                in_axes=nn.broadcast,
-                length=self.num_layers - 1,
-            )
-            carry, _ = stack(*layer_args, last=False, name="layers")(carry, inputs)
-        (nodes, _), _ = HDGTLayer(*layer_args, last=True, name="last_layer")(carry, inputs)
+        for i in range(self.num_layers):
+            nodes, edges = HDGTLayer(
+                self.hidden,
+                self.num_heads,
+                self.aggregator,
+                relations,
+                self.heterogeneous,
+                last=i == self.num_layers - 1,
+                name=f"layer_{i}",
+            )(nodes, edges, inputs)
 
         agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
         traj, logits = TypedHeads(

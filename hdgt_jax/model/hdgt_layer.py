@@ -219,20 +219,21 @@ class HDGTLayer(nn.Module):
     @nn.compact
     def __call__(
         self,
-        carry: tuple[Mapping[str, chex.Array], Mapping[str, chex.Array]],
+        nodes: Mapping[str, chex.Array],
+        edges: Mapping[str, chex.Array],
         inputs: Mapping[str, RelationInputs],
-    ) -> tuple[tuple[dict[str, chex.Array], dict[str, chex.Array]], None]:
-        """Updates ``carry = (nodes, edges)``; ``(carry, x) -> (carry, None)`` as nn.scan wants.
+    ) -> tuple[dict[str, chex.Array], dict[str, chex.Array]]:
+        """Updates every node and edge from the previous layer's values.
 
         Args:
-          carry: nodes (node type -> [N, H]) and edges (relation name -> [N_dst, K, H]).
+          nodes: node type -> [N, H].
+          edges: relation name -> [N_dst, K, H].
           inputs: relation name -> its masks, DeltaPoses and source indices.
 
         Returns:
-          ((nodes, edges), None): the updated nodes (only "agent" in the last layer) and
-          edges (none in the last layer).
+          The updated nodes (only "agent" in the last layer) and edges (none in the last
+          layer).
         """
-        nodes, edges = carry
         node_group = (lambda t: t) if self.heterogeneous else (lambda t: SHARED)
         relations = [r for r in self.relations if not self.last or r.dst == "agent"]
         # Without an edge update only destinations read the normalised features.
@@ -272,4 +273,4 @@ class HDGTLayer(nn.Module):
             for g in dict.fromkeys(node_group(t) for t in aggs)
         }
         new_nodes = {t: updates[node_group(t)](nodes[t], a) for t, a in aggs.items()}
-        return (new_nodes, new_edges), None
+        return new_nodes, new_edges
