@@ -27,6 +27,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_val_scenes = 128
     config.data.num_test_scenes = 128
     config.data.shard_size = 256  # scenes per cache shard
+    config.data.num_workers = 0  # processes that build the graphs (0: the main process)
     config.data.max_agents = 16
     config.data.max_lanes = 32
     config.data.max_signs = 8

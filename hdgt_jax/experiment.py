@@ -40,6 +40,8 @@ from hdgt_jax.types import AgentType, Batch
 RESUMABLE_FIELDS = (
     "data.cache_dir",
     "data.data_dir",
+    "data.num_workers",
+    "data.shard_size",
     "data.num_val_scenes",
     "data.num_test_scenes",
     "train.num_steps",
@@ -104,7 +106,13 @@ def load_split(
     cfg = graph_config(config.data, source.num_history, source.num_future)
     cache_dir = config.data.cache_dir or os.path.join(workdir, "cache")
     cached = pipeline.preprocess(
-        source, cfg, cache_dir, split=split, shard_size=config.data.shard_size, progress=progress
+        source,
+        cfg,
+        cache_dir,
+        split=split,
+        shard_size=config.data.shard_size,
+        num_workers=config.data.num_workers,
+        progress=progress,
     )
     return source, cached
 

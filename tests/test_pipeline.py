@@ -260,3 +260,19 @@ def test_synthetic_source_checks_its_arguments():
     scene = source[1]
     assert scene.agents.num <= 5 and scene.agents.is_target.sum() == 1
     assert source.describe()["generator"]["max_agents"] == 5
+
+
+def test_worker_processes_build_the_same_cache(cached, tmp_path):
+    split, _, _ = cached
+    parallel = pipeline.preprocess(
+        RandomSource(7),
+        GRAPH,
+        str(tmp_path),
+        split="train",
+        shard_size=3,
+        num_workers=2,
+        progress=False,
+        log=lambda _: None,
+    )
+    assert parallel.scene_ids == split.scene_ids and parallel.truncation == split.truncation
+    jax.tree.map(np.testing.assert_array_equal, dict(parallel.arrays), dict(split.arrays))

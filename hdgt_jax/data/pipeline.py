@@ -12,10 +12,12 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import queue
 import shutil
@@ -285,6 +287,7 @@ def preprocess(
     *,
     split: str,
     shard_size: int = 256,
+    num_workers: int = 0,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> CachedSplit:
@@ -294,6 +297,8 @@ def preprocess(
     call with the same source and graph config loads them instead of rebuilding. Shards are
     written to a temporary directory and renamed into place at the end, so an interrupted
     run never leaves a half-written cache behind (and concurrent writers do not clash).
+    With ``num_workers`` > 0 the graphs are built in that many spawned processes (the source
+    must then be picklable).
 
     Returns:
       The split in memory; its truncation totals are printed with ``log``.
@@ -306,6 +311,7 @@ def preprocess(
             graph_cfg,
             directory,
             shard_size=shard_size,
+            num_workers=num_workers,
             progress=progress,
             desc=f"preprocess {split}",
         )
@@ -327,11 +333,10 @@ def _build_cache(
     directory: str,
     *,
     shard_size: int,
+    num_workers: int,
     progress: bool,
     desc: str,
 ) -> None:
-    from hdgt_jax.data.graph import build_graph
-
     if shard_size < 1:
         raise ValueError(f"data.shard_size must be >= 1, got {shard_size}")
     parent = os.path.dirname(os.path.abspath(directory))
@@ -340,10 +345,10 @@ def _build_cache(
     try:
         shards, scene_ids, pending = [], [], []
         truncation: dict[str, int] = {}
-        for index in tqdm.trange(len(source), desc=desc, disable=not progress, unit="scene"):
-            scene = source[index]
-            graph = build_graph(scene, graph_cfg, scene_index=index)
-            scene_ids.append(str(scene.scene_id))
+        graphs = _scene_graphs(source, graph_cfg, num_workers)
+        bar = tqdm.tqdm(graphs, total=len(source), desc=desc, disable=not progress, unit="scene")
+        for index, (scene_id, graph) in enumerate(bar):
+            scene_ids.append(scene_id)
             for name, count in graph.num_truncated.items():
                 truncation[name] = truncation.get(name, 0) + int(count)
             pending.append(graph)
@@ -372,6 +377,45 @@ def _build_cache(
     finally:
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
+
+
+def _scene_graphs(
+    source: SceneSource, graph_cfg: GraphConfig, num_workers: int
+) -> Iterator[tuple[str, SceneGraph]]:
+    """(scene id, graph) of every scene, in order; built by ``num_workers`` processes if > 0."""
+    if num_workers <= 0:
+        for index in range(len(source)):
+            yield _build_one(source, graph_cfg, index)
+        return
+    # Spawned, not forked: the parent runs JAX's threads, which a fork would copy mid-flight.
+    pool = concurrent.futures.ProcessPoolExecutor(
+        num_workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(source, graph_cfg),
+    )
+    try:
+        yield from pool.map(_build_in_worker, range(len(source)), chunksize=16)
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(source: SceneSource, graph_cfg: GraphConfig) -> None:
+    _WORKER.update(source=source, graph_cfg=graph_cfg)
+
+
+def _build_in_worker(index: int) -> tuple[str, SceneGraph]:
+    return _build_one(_WORKER["source"], _WORKER["graph_cfg"], index)
+
+
+def _build_one(source: SceneSource, graph_cfg: GraphConfig, index: int) -> tuple[str, SceneGraph]:
+    from hdgt_jax.data import graph as graph_lib
+
+    scene = source[index]
+    return str(scene.scene_id), graph_lib.build_graph(scene, graph_cfg, scene_index=index)
 
 
 def load_cache(directory: str) -> CachedSplit:
