@@ -18,6 +18,7 @@ from typing import Any
 
 import orbax.checkpoint as ocp
 
+_MAX_REPORT = 1000  # characters of orbax's tree-mismatch report quoted in the error
 PERIODIC = "periodic"
 BEST = "best"
 
@@ -115,12 +116,18 @@ class Checkpoints:
         ``jax.eval_shape`` of the init, with shardings attached).
         """
         manager, step = self.resolve(which)
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state), extra=ocp.args.JsonRestore()
-            ),
+        args = ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract_state), extra=ocp.args.JsonRestore()
         )
+        try:
+            restored = manager.restore(step, args=args)
+        except ValueError as e:
+            # Orbax prints both trees in full; lead with what happened.
+            raise ValueError(
+                f"checkpoint {manager.directory}/{step} does not fit the train state built "
+                "from the config: it was written for another model (config or code version). "
+                f"Orbax reports: {str(e)[:_MAX_REPORT]} ..."
+            ) from e
         return restored["state"], dict(restored["extra"]), step
 
     def wait(self) -> None:

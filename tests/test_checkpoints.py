@@ -76,3 +76,17 @@ def test_restore_by_step_and_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="expected 'latest', 'best' or a step number"):
         ckpts.resolve("newest")
     ckpts.close()
+
+
+def test_restoring_into_another_tree_is_a_clear_error(tmp_path):
+    ckpts = Checkpoints(str(tmp_path), keep=1)
+    ckpts.save(1, _state(1.0), _extra(1))
+    ckpts.wait()
+    other = train_state.TrainState.create(
+        apply_fn=None,
+        params={"w": jnp.zeros((3, 2)), "extra_layer": jnp.zeros(4)},
+        tx=optax.adam(1e-3),
+    )
+    with pytest.raises(ValueError, match=r"periodic/1 does not fit the train state built"):
+        ckpts.restore("latest", abstract_like(other))
+    ckpts.close()
