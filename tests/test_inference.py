@@ -49,7 +49,8 @@ def test_prediction_shapes_sorting_and_global_frame():
     np.testing.assert_allclose(probs.sum(-1), 1.0, rtol=1e-5)
 
     # Reference: the model's agent-frame output, sorted and mapped to the scene frame here.
-    traj, logits = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))({"params": params()}, batch)
+    forward = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))
+    traj, logits = forward({"params": params()}, batch)
     traj, logits = np.asarray(traj, np.float64), np.asarray(logits, np.float64)
     order = np.argsort(-logits, axis=-1, kind="stable")
     expected = geometry.to_global(

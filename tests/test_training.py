@@ -189,7 +189,8 @@ def test_eval_step_matches_model_and_merges():
     batch = scenes_batch()
     parts = [eval_step(params, half(batch, i)) for i in range(2)]
     merged = metrics.finalize(metrics.merge(*parts))
-    traj, logits = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))({"params": params}, batch)
+    forward = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))
+    traj, logits = forward({"params": params}, batch)
     direct = metrics.finalize(
         metrics.accumulate(
             traj,
