@@ -1,8 +1,8 @@
 """Parameter counts and CPU timings of the HDGT model.
 
-Usage:
-  python benchmarks/bench_model.py params            # counts for hidden 128, 3/6 layers
-  python benchmarks/bench_model.py time [--layers 3] # forward / train-step medians
+Usage (from the repository root; the graphs come from ``tests/graph_factory.py``):
+  PYTHONPATH=. python benchmarks/bench_model.py params            # hidden 128, 3/6 layers
+  PYTHONPATH=. python benchmarks/bench_model.py time [--layers 3] # forward / train step
 
 Timings use random graphs with the default ``GraphConfig`` sizes (64 agents, 128 lanes,
 32 signs, default in-edge caps: about 6,900 slots per scene, all of them real) so that every
