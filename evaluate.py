@@ -5,7 +5,7 @@ Without ``--config`` the configuration saved in ``DIR/config.json`` is used. Pri
 table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (predictions).
 """
 
-from absl import app, flags, logging
+from absl import app, flags
 from ml_collections import config_flags
 
 from hdgt_jax import experiment
@@ -25,13 +25,7 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    if not flags.FLAGS["verbosity"].present:
-        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
-        logging.set_verbosity(logging.WARNING)
-    if _DISTRIBUTED.value:
-        import jax
-
-        jax.distributed.initialize()
+    experiment.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
     config = _CONFIG.value
     if config is None:
         config = experiment.load_run_config(_WORKDIR.value)

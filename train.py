@@ -6,7 +6,7 @@ README for what the run prints and writes.
 
 import os
 
-from absl import app, flags, logging
+from absl import app, flags
 from ml_collections import config_flags
 
 from hdgt_jax import experiment
@@ -26,13 +26,7 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    if not flags.FLAGS["verbosity"].present:
-        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
-        logging.set_verbosity(logging.WARNING)
-    if _DISTRIBUTED.value:
-        import jax
-
-        jax.distributed.initialize()
+    experiment.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
     experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 
 

@@ -64,6 +64,17 @@ BEST_METRIC = "minFDE"
 # ----------------------------------------------------------------------------------------
 
 
+def setup_process(distributed: bool, verbosity_flag_present: bool) -> None:
+    """Shared start of the entry scripts: quiet library logs, optional multi-host start."""
+    if not verbosity_flag_present:
+        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
+        from absl import logging
+
+        logging.set_verbosity(logging.WARNING)
+    if distributed:
+        jax.distributed.initialize()
+
+
 def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: int) -> GraphConfig:
     """The ``GraphConfig`` of the config's data section (steps come from the dataset)."""
     buffers = {int(AgentType[name.upper()]): float(v) for name, v in data.radius_buffer_m.items()}
