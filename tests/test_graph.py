@@ -15,7 +15,7 @@ from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import EDGE_TYPES, EdgeType, Lane, Scene, collate
+from hdgt_jax.types import EDGE_TYPES, Agents, AgentType, EdgeType, Lane, Scene, collate
 from tests.scene_factory import random_scene, transform_scene
 
 SMALL = GraphConfig(
@@ -103,6 +103,8 @@ def _candidates(scene, g, etype: EdgeType):
         speed.append(np.linalg.norm(scene.agents.vel[r, last]))
     agents = {"speed": np.array(speed), "type": g.agent_type[: n["agent"]]}
     eps = agent_radius(agents, SMALL, scene.dt * scene.num_future)
+    if etype == EdgeType.AGENT2AGENT:  # symmetric: either agent's radius links both ways
+        return (dist < eps[:, None]) | (dist < eps[None, :]), dist
     return dist < (eps[:, None] if etype.dst == "agent" else eps[None, :]), dist
 
 
@@ -139,6 +141,55 @@ def test_masks_radius_rule_cap_order_and_truncation_counts(seed):
             d = np.take_along_axis(dist, e.src[: n[et.dst]], 1)
             both = e.mask[: n[et.dst], 1:] & e.mask[: n[et.dst], :-1]
             assert (np.diff(d, axis=1)[both] >= -1e-9).all(), name
+
+
+def _two_agent_scene(gap_m: float, vehicle_speed: float):
+    """A static pedestrian (the target) and a vehicle ``gap_m`` ahead, no map."""
+    t, h = 40, 10
+    xy = np.zeros((2, t, 2))
+    xy[1, :, 0] = gap_m
+    vel = np.zeros((2, t, 2))
+    vel[1, :, 0] = vehicle_speed  # the reported velocity decides the radius
+    agents = Agents(
+        ids=np.array([1, 2]),
+        types=np.array([AgentType.PEDESTRIAN, AgentType.VEHICLE], np.int32),
+        xy=xy,
+        vel=vel,
+        heading=np.zeros((2, t)),
+        length=np.full((2, t), 1.0),
+        width=np.full((2, t), 1.0),
+        valid=np.ones((2, t), bool),
+        is_target=np.array([True, False]),
+    )
+    return Scene("two-agents", 0.1, h - 1, agents)
+
+
+@pytest.mark.parametrize("gap_m", [20.0, 45.0])
+def test_agent_agent_edges_are_symmetric_with_the_larger_radius(gap_m):
+    # Pedestrian radius: 10 m (standing); vehicle radius: 10 m/s * 3 s + 30 m = 60 m. Both
+    # gaps are outside the pedestrian's radius and inside the vehicle's, so both agents hear
+    # each other (paper Alg. 1); a one-sided rule would cut the vehicle -> pedestrian edge.
+    g = _graph64(_two_agent_scene(gap_m, vehicle_speed=10.0), ROOMY)
+    e = g.edges["agent2agent"]
+    ped, veh = (int(np.flatnonzero(g.agent_id == i)[0]) for i in (1, 2))
+    heard_by = {v: set(e.src[v][e.mask[v]].tolist()) for v in (ped, veh)}
+    assert heard_by[ped] == {ped, veh}
+    assert heard_by[veh] == {ped, veh}
+    # Beyond both radii neither hears the other.
+    far = _graph64(_two_agent_scene(70.0, vehicle_speed=10.0), ROOMY).edges["agent2agent"]
+    assert far.mask.sum() == 2  # the two self-loops
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=seeds)
+def test_agent_agent_adjacency_is_symmetric_without_a_cap(seed):
+    g = _graph64(random_scene(seed, num_agents=14), ROOMY)
+    e = g.edges["agent2agent"]
+    n = int(g.agent_mask.sum())
+    adj = np.zeros((n, n), bool)
+    rows, slots = np.nonzero(e.mask)
+    adj[rows, e.src[rows, slots]] = True
+    np.testing.assert_array_equal(adj, adj.T)
 
 
 @settings(max_examples=10, deadline=None)

@@ -11,7 +11,8 @@ Steps (HDGT_DESIGN.md sections 1, 2 and 7):
 3. Scenes larger than the padding lose the nodes farthest from the targets (targets are
    never dropped), and every cut is counted in ``num_truncated``.
 4. Edges: agent i and node j are linked when dist(ref_i, ref_j) < eps_i with
-   eps_i = speed_i * future_horizon_s + buffer(type_i). Distances are between reference
+   eps_i = speed_i * future_horizon_s + buffer(type_i); two agents i, j are linked both ways
+   when their distance is below max(eps_i, eps_j) (paper Alg. 1). Distances are between reference
    points (a polyline's arc-length middle point, a polygon's centroid), as the paper states;
    the authors' release uses the nearest polyline point instead. Lane-lane edges follow the
    topology. Each destination keeps its ``max_in_edges[type]`` nearest in-edges.
@@ -269,6 +270,20 @@ def agent_radius(agents: dict, cfg: GraphConfig, horizon_s: float) -> np.ndarray
     return agents["speed"] * horizon_s + buffer
 
 
+def radius_threshold(etype: EdgeType, eps: np.ndarray) -> np.ndarray:
+    """The distance below which a radius edge of type ``etype`` exists, broadcast to
+    [N_dst, N_src] (``eps`` per agent node).
+
+    Agent-agent edges are symmetric (paper Alg. 1 sets both A[i, j] and A[j, i] when the
+    distance is below eps_i; the authors' release uses max(eps_i, eps_j), the same rule): a
+    pedestrian hears a fast vehicle inside the vehicle's radius even when it is outside its
+    own. Between an agent and a map node the agent's radius decides, whichever end it is.
+    """
+    if etype == EdgeType.AGENT2AGENT:
+        return np.maximum(eps[:, None], eps[None, :])
+    return eps[:, None] if etype.dst == "agent" else eps[None, :]
+
+
 def _edge_set(etype: EdgeType, agents, lanes, signs, scene, cfg) -> tuple[dict, int]:
     nodes = {"agent": agents, "lane": lanes, "sign": signs}
     src, dst = nodes[etype.src], nodes[etype.dst]
@@ -277,8 +292,7 @@ def _edge_set(etype: EdgeType, agents, lanes, signs, scene, cfg) -> tuple[dict, 
         candidate = lanes["adjacency"][etype]
     else:
         eps = agent_radius(agents, cfg, scene.dt * scene.num_future)
-        # The agent's own radius decides, whichever end of the edge it is.
-        candidate = dist < (eps[:, None] if etype.dst == "agent" else eps[None, :])
+        candidate = dist < radius_threshold(etype, eps)
     index, mask = select_nearest(dist, candidate, cfg.max_in_edges[etype.value])
     pose = (
         geometry.delta_pose(src["ref"][index], dst["ref"][:, None])
