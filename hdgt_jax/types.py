@@ -136,6 +136,7 @@ AGENT_FEATURES: tuple[str, ...] = (
     "length",
     "width",
     "valid",
+    "extrapolated",
 )
 
 
@@ -401,16 +402,20 @@ class SceneGraph:
     batch axis B on every array. Every node is expressed in its own reference frame.
 
     Agents:
-      agent_hist: float32 [A, H, 9]   per-step features in the agent frame: x, y, vx, vy,
+      agent_hist: float32 [A, H, 10]  per-step features in the agent frame
+                                      (``AGENT_FEATURES``): x, y, vx, vy,
                                       cos/sin(heading - th_ref), length, width, valid
-                                      (valid = 1 if observed, 0 if interpolated or held).
+                                      (1 if observed, 0 if interpolated, held or
+                                      extrapolated), extrapolated (1 after the last
+                                      observation: carried on at constant velocity).
       agent_type: int32 [A]           ``AgentType``; 0 for padding.
       agent_mask: bool [A]            real agent.
       agent_is_target: bool [A]       prediction target (implies agent_mask).
       agent_future: float32 [A, F, 2] future positions in the agent frame (0 where invalid).
       agent_future_mask: bool [A, F]  future label observed.
-      agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the last
-                                      observed state.
+      agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the
+                                      position at the current step (extrapolated at constant
+                                      velocity if unobserved there), last observed heading.
       agent_id: int32 [A]             dataset track id; -1 for padding.
     Lanes (centerline pieces after splitting):
       lane_points: float32 [L, P, 2]  resampled centerline in the lane frame.

@@ -76,6 +76,7 @@ class GlobalScene:
     agent_heading: np.ndarray  # [A, H]
     agent_size: np.ndarray  # [A, H, 2] length, width
     agent_valid: np.ndarray  # bool [A, H]
+    agent_extrapolated: np.ndarray  # bool [A, H] steps after the last observation
     agent_future: np.ndarray  # [A, F, 2]
     agent_future_mask: np.ndarray  # bool [A, F]
     agent_type: np.ndarray  # int [A]
@@ -142,6 +143,13 @@ def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
     )
     valid = rng.random((a, h)) > 0.2
     valid[:, -1] = True
+    # Some agents were last seen a step or two before the current one (graph building carries
+    # them on at constant velocity; here the positions are exact anyway).
+    # (A separate stream keeps the other draws of ``seed`` as they were.)
+    last_seen = h - 1 - np.random.default_rng([seed, 1]).choice(3, a, p=[0.6, 0.2, 0.2])
+    extrapolated = np.arange(h)[None] > last_seen[:, None]
+    valid &= ~extrapolated
+    valid[np.arange(a), last_seen] = True
     agent_mask = np.arange(a) < sizes.agents
     is_target = agent_mask & (rng.random(a) < 0.5)
     is_target[rng.integers(0, sizes.agents)] = True
@@ -164,6 +172,7 @@ def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
         agent_heading=heading[:, :h],
         agent_size=np.array(size),
         agent_valid=valid,
+        agent_extrapolated=extrapolated,
         agent_future=xy[:, h:],
         agent_future_mask=rng.random((a, f)) > 0.15,
         agent_type=rng.integers(0, len(AgentType), a).astype(np.int32),
@@ -229,6 +238,7 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
             np.sin(rel_heading)[..., None],
             scene.agent_size,
             scene.agent_valid[..., None].astype(np.float64),
+            scene.agent_extrapolated[..., None].astype(np.float64),
         ],
         axis=-1,
     )

@@ -15,7 +15,7 @@ from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import EDGE_TYPES, Agents, AgentType, EdgeType, Lane, Scene, collate
+from hdgt_jax.types import AGENT_FEATURES, EDGE_TYPES, Agents, AgentType, EdgeType, Lane, Scene, collate
 from tests.scene_factory import random_scene, transform_scene
 
 SMALL = GraphConfig(
@@ -41,7 +41,7 @@ def test_shapes_and_dtypes_of_graph_and_batch():
     g = build_graph(random_scene(1), SMALL, scene_index=3)
     g.validate()
     a, h, f = SMALL.max_agents, SMALL.num_history, SMALL.num_future
-    chex.assert_shape(g.agent_hist, (a, h, 9))
+    chex.assert_shape(g.agent_hist, (a, h, len(AGENT_FEATURES)))
     chex.assert_shape(g.agent_future, (a, f, 2))
     chex.assert_shape(g.lane_points, (SMALL.max_lanes, SMALL.lane_points, 2))
     chex.assert_shape(g.sign_points, (SMALL.max_signs, SMALL.sign_points, 2))
@@ -52,7 +52,7 @@ def test_shapes_and_dtypes_of_graph_and_batch():
     assert int(g.scene_index) == 3
     batch = collate([g, build_graph(random_scene(2), SMALL, scene_index=4)])
     batch.validate()
-    chex.assert_shape(batch.agent_hist, (2, a, h, 9))
+    chex.assert_shape(batch.agent_hist, (2, a, h, len(AGENT_FEATURES)))
     chex.assert_shape(batch.edges["lane_next"].mask, (2, SMALL.max_lanes, 4))
     np.testing.assert_array_equal(batch.scene_index, [3, 4])
 
@@ -356,6 +356,38 @@ def test_missing_observed_steps_are_interpolated_and_flagged():
     m = g.agent_future_mask[row]
     np.testing.assert_allclose(fut[m], a.xy[0, scene.num_history :][m], atol=1e-9)
     assert np.isfinite(g.agent_hist).all() and np.isfinite(g.agent_future).all()
+
+
+def test_agents_unseen_at_the_current_step_are_extrapolated_and_flagged():
+    scene = random_scene(3, num_agents=4, missing_prob=0.0)
+    a = scene.agents
+    h, dt = scene.num_history, scene.dt
+    row_in = int(np.flatnonzero(~a.is_target)[0])
+    valid = a.valid.copy()
+    valid[row_in, h - 3 : h] = False  # last seen two steps before the current one
+    scene = dataclasses.replace(scene, agents=dataclasses.replace(a, valid=valid))
+    g = _graph64(scene, ROOMY)
+    row = int(np.flatnonzero(g.agent_id == a.ids[row_in])[0])
+    last = h - 4
+    expected_xy = a.xy[row_in, last] + 3 * dt * a.vel[row_in, last]
+    np.testing.assert_allclose(g.agent_ref[row, :2], expected_xy, atol=1e-9)
+    np.testing.assert_allclose(g.agent_ref[row, 2], geometry.wrap_angle(a.heading[row_in, last]))
+    hist = g.agent_hist[row]
+    col = {name: i for i, name in enumerate(AGENT_FEATURES)}
+    np.testing.assert_array_equal(hist[:, col["extrapolated"]], np.arange(h) > last)
+    np.testing.assert_array_equal(hist[:, col["valid"]], valid[row_in, :h])
+    # The carried-on steps follow the last velocity and end at the reference (the origin).
+    path = geometry.to_global(hist[last:, :2], g.agent_ref[row])
+    expected = a.xy[row_in, last] + np.outer(np.arange(4) * dt, a.vel[row_in, last])
+    np.testing.assert_allclose(path, expected, atol=1e-9)
+    np.testing.assert_allclose(hist[-1, :2], 0.0, atol=1e-9)
+    # Future labels are relative to the extrapolated pose and map back onto the scene.
+    fut = geometry.to_global(g.agent_future[row], g.agent_ref[row])
+    m = g.agent_future_mask[row]
+    np.testing.assert_allclose(fut[m], a.xy[row_in, h:][m], atol=1e-9)
+    # Agents observed at the current step are not flagged.
+    others = g.agent_mask & (np.arange(len(g.agent_mask)) != row)
+    assert not g.agent_hist[others][..., col["extrapolated"]].any()
 
 
 def test_unobserved_agents_are_counted():

@@ -3,8 +3,10 @@
 Steps (HDGT_DESIGN.md sections 1, 2 and 7):
 
 1. Agents observed at least once in the history become nodes; missing observed steps are
-   interpolated (held constant before the first / after the last observation) and flagged.
-   Reference pose = last observed position and heading.
+   interpolated (held before the first observation) and flagged. An agent last observed
+   before the current step is extrapolated to it at constant velocity (steps flagged
+   ``extrapolated``). Reference pose = position at the current step (observed or
+   extrapolated) and last observed heading.
 2. Lanes longer than ``lane_split_m`` are cut into equal pieces; prev/next/left/right carry
    over to the pieces. Long sign polylines (road lines, edges) are cut the same way (they
    have no topology). Polylines are resampled to a fixed point count.
@@ -25,7 +27,7 @@ import numpy as np
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import EDGE_TYPES, EdgeSet, EdgeType, Scene, SceneGraph
+from hdgt_jax.types import AGENT_FEATURES, EDGE_TYPES, EdgeSet, EdgeType, Scene, SceneGraph
 
 # Distances are rounded to this many metres before ordering, so that a rigidly transformed
 # copy of a scene (float round-off) orders equidistant candidates the same way.
@@ -98,12 +100,13 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     obs_valid = a.valid[:, :h]
     observed = obs_valid.any(axis=1)
     rows = np.flatnonzero(observed)
-    hist = np.zeros((len(rows), h, 9))
+    hist = np.zeros((len(rows), h, len(AGENT_FEATURES)))
     ref = np.zeros((len(rows), 3))
     speed = np.zeros(len(rows))
     for out, i in enumerate(rows):
         valid = obs_valid[i]
         last = int(np.flatnonzero(valid)[-1])
+        extrapolated = np.arange(h) > last
         heading = a.heading[i, :h].copy()
         heading[valid] = np.unwrap(heading[valid])
         raw = np.concatenate(
@@ -117,7 +120,13 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
             axis=-1,
         )
         raw = _interpolate_history(raw, valid)
-        ref[out] = (a.xy[i, last, 0], a.xy[i, last, 1], geometry.wrap_angle(a.heading[i, last]))
+        # An agent last seen before the current step is carried on at its last velocity (as
+        # the authors' release does), so its reference pose, radius, DeltaPoses and future
+        # labels use where it is now, not a stale position; those steps are flagged.
+        raw[extrapolated, :2] = raw[last, :2] + np.outer(
+            (np.flatnonzero(extrapolated) - last) * scene.dt, raw[last, 2:4]
+        )
+        ref[out] = (raw[-1, 0], raw[-1, 1], geometry.wrap_angle(a.heading[i, last]))
         speed[out] = np.linalg.norm(a.vel[i, last])
         dth = raw[:, 4] - ref[out, 2]
         hist[out] = np.concatenate(
@@ -128,6 +137,7 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
                 np.sin(dth)[:, None],
                 raw[:, 5:7],
                 valid[:, None],
+                extrapolated[:, None],
             ],
             axis=-1,
         )

@@ -66,7 +66,7 @@ class AgentEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, hist: chex.Array, agent_type: chex.Array) -> chex.Array:
-        """hist: float [A, T, 9] per-step features; agent_type: int [A] -> [A, H]."""
+        """hist: float [A, T, C] features (``AGENT_FEATURES``); agent_type: int [A] -> [A, H]."""
         widths = (max(self.hidden // 4, 1), max(self.hidden // 2, 1), self.hidden)
         x = hist
         for stage, width in enumerate(widths):
