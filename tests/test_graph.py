@@ -15,7 +15,16 @@ from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import AGENT_FEATURES, EDGE_TYPES, Agents, AgentType, EdgeType, Lane, Scene, collate
+from hdgt_jax.types import (
+    AGENT_FEATURES,
+    EDGE_TYPES,
+    Agents,
+    AgentType,
+    EdgeType,
+    Lane,
+    Scene,
+    collate,
+)
 from tests.scene_factory import random_scene, transform_scene
 
 SMALL = GraphConfig(
