@@ -54,9 +54,13 @@ def get_config() -> ml_collections.ConfigDict:
     # HDGT constructor arguments (num_future comes from the data).
     config.model = ml_collections.ConfigDict()
     config.model.hidden = 64
-    config.model.num_layers = 2
+    config.model.num_layers = 3
     config.model.num_heads = 4
     config.model.num_modes = 6
+    # What a layer's edge update reads of its source node: "previous" (the layer's input, the
+    # paper's equations) or "updated" (after the layer's node update: one hop per layer).
+    config.model.edge_source = "previous"
+    config.model.mlp_ratio = 1  # node FFN / edge MLP width in units of hidden (paper: 4)
     config.model.frame = "relative"  # ablation: "fixed" (one scene frame)
     config.model.use_map = True
     config.model.heterogeneous = True

@@ -1,4 +1,4 @@
-"""A seconds-long configuration for tests: a few small scenes and a one-layer model."""
+"""A seconds-long configuration for tests: a few small scenes and a two-layer model."""
 
 import ml_collections
 
@@ -21,7 +21,9 @@ def get_config() -> ml_collections.ConfigDict:
     for name in config.data.max_in_edges:
         config.data.max_in_edges[name] = min(config.data.max_in_edges[name], 4)
     config.model.hidden = 16
-    config.model.num_layers = 1
+    # The shallowest depth at which every relation reaches the heads.
+    config.model.num_layers = 2
+    config.model.edge_source = "updated"
     config.model.num_heads = 2
     config.model.num_modes = 3
     config.train.batch_size = 4

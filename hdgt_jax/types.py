@@ -160,6 +160,10 @@ class Agents:
       valid: bool [N, T] whether the state at that step was observed. Values at invalid
                         steps are ignored (they may hold anything, including NaN).
       is_target: bool [N] prediction targets (must be valid at the current step).
+      is_ego: bool [N] or None: the autonomous vehicle that recorded the scene (at most one,
+                        valid at the current step), where the dataset says which it is.
+                        The fixed-frame ablation centres the scene on it; None or all False
+                        falls back to the first target.
     """
 
     ids: np.ndarray
@@ -171,6 +175,7 @@ class Agents:
     width: np.ndarray
     valid: np.ndarray
     is_target: np.ndarray
+    is_ego: np.ndarray | None = None
 
     @property
     def num(self) -> int:
@@ -304,6 +309,8 @@ def _validate_scene(scene: Scene) -> None:
             f"target agent id {int(a.ids[not_current][0])} is not "
             f"valid at the current step {scene.current_step}",
         )
+    if a.is_ego is not None:
+        _validate_ego(scene)
     for name in ("xy", "vel", "heading", "length", "width"):
         values = getattr(a, name)
         finite = np.isfinite(values) if values.ndim == 2 else np.isfinite(values).all(-1)
@@ -319,6 +326,26 @@ def _validate_scene(scene: Scene) -> None:
 
     _validate_lanes(scene)
     _validate_signs(scene)
+
+
+def _validate_ego(scene: Scene) -> None:
+    a = scene.agents
+    is_ego = np.asarray(a.is_ego)
+    if is_ego.shape != (a.num,) or is_ego.dtype != np.bool_:
+        _fail(
+            scene,
+            "agents.is_ego",
+            f"expected a bool array of shape ({a.num},), got {is_ego.dtype} {is_ego.shape}",
+        )
+    if is_ego.sum() > 1:
+        _fail(scene, "agents.is_ego", f"at most one ego agent, got ids {a.ids[is_ego].tolist()}")
+    if (is_ego & ~a.valid[:, scene.current_step]).any():
+        _fail(
+            scene,
+            "agents.is_ego",
+            f"ego agent id {int(a.ids[is_ego][0])} is not valid at the current step "
+            f"{scene.current_step}",
+        )
 
 
 def _validate_polyline(scene: Scene, field: str, points: np.ndarray) -> None:
@@ -411,6 +438,7 @@ class SceneGraph:
       agent_type: int32 [A]           ``AgentType``; 0 for padding.
       agent_mask: bool [A]            real agent.
       agent_is_target: bool [A]       prediction target (implies agent_mask).
+      agent_is_ego: bool [A]          the autonomous vehicle, where the dataset names it.
       agent_future: float32 [A, F, 2] future positions in the agent frame (0 where invalid).
       agent_future_mask: bool [A, F]  future label observed.
       agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the
@@ -444,6 +472,7 @@ class SceneGraph:
     agent_type: chex.Array
     agent_mask: chex.Array
     agent_is_target: chex.Array
+    agent_is_ego: chex.Array
     agent_future: chex.Array
     agent_future_mask: chex.Array
     agent_ref: chex.Array
@@ -481,7 +510,14 @@ class SceneGraph:
         q = self.sign_points.shape[-2]
         chex.assert_shape(self.agent_hist, (*b, a, h, len(AGENT_FEATURES)))
         chex.assert_shape(
-            [self.agent_type, self.agent_mask, self.agent_is_target, self.agent_id], (*b, a)
+            [
+                self.agent_type,
+                self.agent_mask,
+                self.agent_is_target,
+                self.agent_is_ego,
+                self.agent_id,
+            ],
+            (*b, a),
         )
         chex.assert_shape(self.agent_future, (*b, a, f, 2))
         chex.assert_shape(self.agent_future_mask, (*b, a, f))
@@ -520,6 +556,7 @@ class SceneGraph:
             [
                 self.agent_mask,
                 self.agent_is_target,
+                self.agent_is_ego,
                 self.agent_future_mask,
                 self.lane_mask,
                 self.lane_stop,

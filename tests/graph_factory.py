@@ -82,6 +82,7 @@ class GlobalScene:
     agent_type: np.ndarray  # int [A]
     agent_mask: np.ndarray  # bool [A]
     agent_is_target: np.ndarray  # bool [A]
+    agent_is_ego: np.ndarray  # bool [A]
     lane_points: np.ndarray  # [L, P, 2]
     lane_type: np.ndarray
     lane_light: np.ndarray  # int [L, H]
@@ -153,6 +154,8 @@ def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
     agent_mask = np.arange(a) < sizes.agents
     is_target = agent_mask & (rng.random(a) < 0.5)
     is_target[rng.integers(0, sizes.agents)] = True
+    is_ego = np.zeros(a, bool)
+    is_ego[np.random.default_rng([seed, 2]).integers(0, sizes.agents)] = True
 
     sign_type = rng.integers(0, len(SignType), sizes.max_signs)
     sign_points = _polyline(rng, sizes.max_signs, sizes.sign_points, 1.5)
@@ -178,6 +181,7 @@ def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
         agent_type=rng.integers(0, len(AgentType), a).astype(np.int32),
         agent_mask=agent_mask,
         agent_is_target=is_target,
+        agent_is_ego=is_ego,
         lane_points=_polyline(rng, sizes.max_lanes, sizes.lane_points, 2.0),
         lane_type=rng.integers(0, len(LaneType), sizes.max_lanes).astype(np.int32),
         lane_light=rng.integers(0, len(LightState), (sizes.max_lanes, h)).astype(np.int32),
@@ -257,6 +261,7 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         agent_type=i32(scene.agent_type),
         agent_mask=scene.agent_mask.copy(),
         agent_is_target=scene.agent_is_target.copy(),
+        agent_is_ego=scene.agent_is_ego.copy(),
         agent_future=f32(future),
         agent_future_mask=scene.agent_future_mask.copy(),
         agent_ref=f32(r["agent"]),
@@ -293,6 +298,7 @@ _NODE_FIELDS = {
         "agent_type",
         "agent_mask",
         "agent_is_target",
+        "agent_is_ego",
         "agent_future",
         "agent_future_mask",
         "agent_ref",
@@ -302,7 +308,7 @@ _NODE_FIELDS = {
     "sign": ("sign_points", "sign_type", "sign_mask", "sign_ref"),
 }
 # Fields that must stay False on padded rows; ids must stay in range.
-_FALSE_ON_PADDING = ("agent_mask", "agent_is_target", "lane_mask", "sign_mask")
+_FALSE_ON_PADDING = ("agent_mask", "agent_is_target", "agent_is_ego", "lane_mask", "sign_mask")
 _ID_RANGE = {
     "agent_type": len(AgentType),
     "lane_type": len(LaneType),

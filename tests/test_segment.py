@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdgt_jax.ops.segment import (
-    masked_segment_mean,
     masked_segment_softmax,
+    masked_segment_sum,
     masked_segment_weighted_sum,
 )
 
@@ -92,16 +92,16 @@ def test_extreme_real_scores_do_not_overflow():
     assert np.all(got[0] == 0.0)
 
 
-def test_masked_mean_and_weighted_sum():
+def test_masked_sum_and_weighted_sum():
     rng = np.random.default_rng(0)
     values = rng.normal(size=(N, K, HEADS, D)).astype(np.float32)
     mask = rng.random((N, K)) < 0.5
     mask[3] = False
     values[~mask] = np.nan  # padded values must not leak, not even as NaN
-    mean = np.asarray(jax.jit(masked_segment_mean)(values, mask))
+    total = np.asarray(jax.jit(masked_segment_sum)(values, mask))
     for n in range(N):
-        expected = values[n, mask[n]].mean(0) if mask[n].any() else np.zeros((HEADS, D))
-        np.testing.assert_allclose(mean[n], expected, rtol=1e-5, atol=1e-6)
+        expected = values[n, mask[n]].sum(0) if mask[n].any() else np.zeros((HEADS, D))
+        np.testing.assert_allclose(total[n], expected, rtol=1e-5, atol=1e-6)
 
     weights = np.asarray(softmax(rng.normal(size=(N, K, HEADS)).astype(np.float32), mask))
     got = np.asarray(jax.jit(masked_segment_weighted_sum)(weights, values, mask))

@@ -11,7 +11,8 @@ Steps (HDGT_DESIGN.md sections 1, 2 and 7):
    over to the pieces. Long sign polylines (road lines, edges) are cut the same way (they
    have no topology). Polylines are resampled to a fixed point count.
 3. Scenes larger than the padding lose the nodes farthest from the targets (targets are
-   never dropped), and every cut is counted in ``num_truncated``.
+   never dropped, the ego agent only if the targets fill the padding), and every cut is
+   counted in ``num_truncated``.
 4. Edges: agent i and node j are linked when dist(ref_i, ref_j) < eps_i with
    eps_i = speed_i * future_horizon_s + buffer(type_i); two agents i, j are linked both ways
    when their distance is below max(eps_i, eps_j) (paper Alg. 1). Distances are between reference
@@ -148,6 +149,7 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
         "hist": hist,
         "type": a.types[rows].astype(np.int32),
         "is_target": a.is_target[rows],
+        "is_ego": (np.zeros(a.num, bool) if a.is_ego is None else np.asarray(a.is_ego))[rows],
         "future": future,
         "future_mask": fut_valid,
         "ref": ref,
@@ -259,7 +261,8 @@ def _truncate(nodes: dict, target_xy: np.ndarray, limit: int, scene_id: str, nam
                 f"scene {scene_id!r}: field 'agents.is_target': {int(nodes['is_target'].sum())} "
                 f"targets do not fit into max_agents={limit}"
             )
-        dist = np.where(nodes["is_target"], -1.0, dist)
+        # Targets first, then the ego (the fixed-frame ablation's origin).
+        dist = np.where(nodes["is_target"], -2.0, np.where(nodes["is_ego"], -1.0, dist))
     keep = np.sort(np.argsort(np.round(dist, _DIST_DECIMALS), kind="stable")[:limit])
     for key, value in list(nodes.items()):
         if key == "adjacency":
@@ -364,6 +367,7 @@ def _assemble(
         agent_type=_pad(agents["type"], a, np.int32),
         agent_mask=_pad(np.ones(n_agents, bool), a, bool),
         agent_is_target=_pad(agents["is_target"], a, bool),
+        agent_is_ego=_pad(agents["is_ego"], a, bool),
         agent_future=_pad(agents["future"], a, f32),
         agent_future_mask=_pad(agents["future_mask"], a, bool),
         agent_ref=_pad(agents["ref"], a, f32),

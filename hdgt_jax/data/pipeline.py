@@ -36,7 +36,7 @@ from hdgt_jax.types import Batch, EdgeSet, Scene, SceneGraph, collate
 
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
 # read as new ones.
-CACHE_FORMAT_VERSION = 3
+CACHE_FORMAT_VERSION = 4
 MANIFEST = "manifest.json"
 
 

@@ -2,26 +2,30 @@
 
 The module reads one ``SceneGraph`` without a batch axis; batches are handled by
 ``jax.vmap`` over the module's apply. Parameter tree: ``agent_encoder``, ``lane_encoder``,
-``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layer_0`` .. ``layer_{L-1}`` (the
-last one updates agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set
-per ``AgentType``).
+``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layer_0`` .. ``layer_{L-1}`` (each
+holding only the updates that can reach the heads, ``HDGT.plans``: the last layer updates
+agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set per ``AgentType``).
 
 Ablation switches (paper Sec. 4.5-4.6):
 
 * ``frame="fixed"``: the "Fixed Reference" strategy. Every node's input is re-expressed in
-  the frame of the scene's first target agent, every DeltaPose becomes the identity (all
-  nodes share that one frame), the heads predict in that frame and the trajectories are
-  mapped back into each agent's own frame before returning, so losses and inference are
-  the same for both frames.
+  the frame of the ego (autonomous) vehicle as in the paper, or, in scenes without one (the
+  synthetic scenes), of the scene's first target (``fixed_frame_origin``); every DeltaPose
+  becomes the identity (all nodes share that one frame), the heads predict in that frame
+  and the trajectories are mapped back into each agent's own frame before returning, so
+  losses and inference are the same for both frames.
 * ``use_map=False``: lane and sign nodes and every edge touching them are dropped.
 * ``heterogeneous=False``: one parameter set for all node, edge and agent types (the
   per-modality encoders stay, since their inputs differ); each destination attends over all
   of its in-edges in one softmax.
 * ``merge_lane_edges=True``: the four lane-lane edge types form one relation.
-* ``aggregator="gcn"``: a masked mean over the real slots replaces the attention.
+* ``aggregator="gcn"``: the paper's "GCN Function": per-relation message MLPs summed over the
+  in-edges and an MLP node update of [aggregate, old feature] replace the attention and FFN.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import chex
 import flax.linen as nn
@@ -31,12 +35,18 @@ import jax.numpy as jnp
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder, ViewShift
 from hdgt_jax.model.hdgt_layer import (
     AGGREGATORS,
+    EDGE_SOURCES,
     SHARED,
     HDGTLayer,
+    LayerPlan,
     Relation,
     RelationInputs,
     build_relations,
     gather_sources,
+    initial_edges,
+    min_layers,
+    plan_layers,
+    unreachable_relations,
 )
 from hdgt_jax.model.heads import TypedHeads
 from hdgt_jax.ops import geometry
@@ -62,9 +72,16 @@ def apply_pose(xy: chex.Array, pose: chex.Array) -> chex.Array:
     return _rotate(xy, pose) + pose[..., :2]
 
 
+def fixed_frame_origin(graph: SceneGraph) -> chex.Array:
+    """The row of the fixed-frame ablation's origin agent: the ego (autonomous) vehicle, as
+    in the paper (Sec. 4.5), where the dataset names it; else the scene's first target."""
+    ego = graph.agent_is_ego & graph.agent_mask
+    return jnp.where(ego.any(), jnp.argmax(ego), jnp.argmax(graph.agent_is_target))
+
+
 def _fixed_frame_inputs(graph: SceneGraph) -> tuple[chex.Array, chex.Array, chex.Array]:
-    """History, lane points and sign points re-expressed in the first target's frame."""
-    ref = graph.agent_ref[jnp.argmax(graph.agent_is_target)]
+    """History, lane points and sign points re-expressed in the origin agent's frame."""
+    ref = graph.agent_ref[fixed_frame_origin(graph)]
     agent_pose = geometry.delta_pose(graph.agent_ref, ref)[:, None]
     hist = graph.agent_hist
     hist = hist.at[..., _XY].set(apply_pose(hist[..., _XY], agent_pose))
@@ -112,6 +129,14 @@ class HDGT(nn.Module):
       heterogeneous: type-specific parameters (False: one shared set).
       merge_lane_edges: one relation for the four lane-lane edge types.
       aggregator: "attention" or "gcn".
+      edge_source: what a layer's edge update reads of its source node: "previous" (the
+        layer's input, the paper's equations) or "updated" (after the layer's node update:
+        one hop per layer); see ``hdgt_layer``.
+      mlp_ratio: width of the node FFNs and edge MLPs in units of ``hidden`` (the paper and
+        the authors' release: 4).
+      allow_unreachable: build a model in which some relation cannot reach the heads (too
+        few layers, e.g. for a depth ablation) with a warning; by default that is an error.
+        Parameters that cannot get a gradient are never built either way.
     """
 
     hidden: int = 128
@@ -124,6 +149,9 @@ class HDGT(nn.Module):
     heterogeneous: bool = True
     merge_lane_edges: bool = False
     aggregator: str = "attention"
+    edge_source: str = "previous"
+    mlp_ratio: int = 1
+    allow_unreachable: bool = False
 
     def __post_init__(self):
         if self.frame not in FRAMES:
@@ -132,7 +160,11 @@ class HDGT(nn.Module):
             raise ValueError(
                 f"HDGT.aggregator must be one of {AGGREGATORS}, got {self.aggregator!r}"
             )
-        for name in ("hidden", "num_layers", "num_heads", "num_modes", "num_future"):
+        if self.edge_source not in EDGE_SOURCES:
+            raise ValueError(
+                f"HDGT.edge_source must be one of {EDGE_SOURCES}, got {self.edge_source!r}"
+            )
+        for name in ("hidden", "num_layers", "num_heads", "num_modes", "num_future", "mlp_ratio"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HDGT.{name} must be >= 1, got {getattr(self, name)}")
         if self.hidden % self.num_heads or self.hidden < 4:
@@ -140,7 +172,34 @@ class HDGT(nn.Module):
                 f"HDGT.hidden ({self.hidden}) must be >= 4 and a multiple of "
                 f"HDGT.num_heads ({self.num_heads})"
             )
+        self._check_reach()
         super().__post_init__()
+
+    @property
+    def relations(self) -> tuple[Relation, ...]:
+        return build_relations(self.use_map, self.heterogeneous, self.merge_lane_edges)
+
+    @property
+    def plans(self) -> tuple[LayerPlan, ...]:
+        """Per layer, the updates that can reach the heads (``hdgt_layer.plan_layers``)."""
+        return plan_layers(self.relations, self.num_layers, self.edge_source)
+
+    def _check_reach(self) -> None:
+        unreachable = unreachable_relations(self.relations, self.plans)
+        if not unreachable:
+            return
+        message = (
+            f"HDGT with num_layers={self.num_layers} and edge_source={self.edge_source!r}: the "
+            f"relations {unreachable} cannot reach the prediction heads (their parameters are "
+            f"not built and their inputs are ignored). Every relation reaches them from "
+            f"num_layers={min_layers(self.relations, self.edge_source)}"
+        )
+        if not self.allow_unreachable:
+            raise ValueError(
+                f"{message}; use that depth, or set allow_unreachable=True (e.g. for a depth "
+                "ablation)."
+            )
+        warnings.warn(message + ".", UserWarning, stacklevel=3)
 
     @nn.compact
     def __call__(self, graph: SceneGraph) -> tuple[chex.Array, chex.Array]:
@@ -162,7 +221,9 @@ class HDGT(nn.Module):
         graph = jax.tree.map(jnp.asarray, graph)
         fixed = self.frame == "fixed"
         head_types = NUM_AGENT_TYPES if self.heterogeneous else 1
-        relations = build_relations(self.use_map, self.heterogeneous, self.merge_lane_edges)
+        relations, plans = self.relations, self.plans
+        by_name = {r.name: r for r in relations}
+        first = initial_edges(plans)
 
         if fixed:
             hist, lane_points, sign_points = _fixed_frame_inputs(graph)
@@ -184,16 +245,18 @@ class HDGT(nn.Module):
             node_masks["lane"] = graph.lane_mask
             node_masks["sign"] = graph.sign_mask
         inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
-        edges = self._view_shift(nodes, relations, inputs)
+        edges = self._view_shift(nodes, [by_name[n] for n in first], inputs)
 
-        for i in range(self.num_layers):
+        for i, plan in enumerate(plans):
             nodes, edges = HDGTLayer(
                 self.hidden,
                 self.num_heads,
                 self.aggregator,
                 relations,
                 self.heterogeneous,
-                last=i == self.num_layers - 1,
+                plan,
+                self.edge_source,
+                self.mlp_ratio,
                 name=f"layer_{i}",
             )(nodes, edges, inputs)
 
@@ -202,23 +265,24 @@ class HDGT(nn.Module):
             self.hidden, self.num_modes, self.num_future, head_types, name="heads"
         )(agent, graph.agent_type)
         if fixed:
-            ref = graph.agent_ref[jnp.argmax(graph.agent_is_target)]
+            ref = graph.agent_ref[fixed_frame_origin(graph)]
             traj = apply_pose(traj, geometry.delta_pose(ref, graph.agent_ref)[:, None, None])
         return traj, logits
 
     def _view_shift(
         self,
         nodes: dict[str, chex.Array],
-        relations: tuple[Relation, ...],
+        relations: list[Relation],
         inputs: dict[str, RelationInputs],
     ) -> dict[str, chex.Array]:
-        """Initial edge features e0 of every relation: relation name -> [N_dst, K, H]."""
+        """Initial edge features e0 of the given relations: relation name -> [N_dst, K, H]."""
         group = (lambda s: s) if self.heterogeneous else (lambda s: SHARED)
+        sources = [s for s in nodes if any(s in r.sources for r in relations)]
         units = {
             g: ViewShift(self.hidden, name=f"view_shift_{g}")
-            for g in dict.fromkeys(group(s) for s in nodes)
+            for g in dict.fromkeys(group(s) for s in sources)
         }
-        projected = {s: units[group(s)].project(x) for s, x in nodes.items()}
+        projected = {s: units[group(s)].project(nodes[s]) for s in sources}
         edges = {}
         for r in relations:
             (unit_name,) = {group(s) for s in r.sources}

@@ -6,17 +6,33 @@ destination's slots with one set of parameters. Normally a relation is one edge 
 with ``heterogeneous=False`` every destination type has one relation made of all its in-edge
 types and all relations share one parameter set (a homogeneous graph transformer).
 
-Per layer, from the previous layer's node features v and edge features e (pre-LayerNorm
-residual blocks, as in the paper's Transformer equations):
+Per layer, from node features v and edge features e (pre-LayerNorm residual blocks, as in
+the paper's Transformer equations; W = ``mlp_ratio`` * H):
 
   for every relation r into node type n, with query q = W_q LN(v) and, per slot,
     [k | val | z] = W_e LN(e) + b   (one fused matmul: key, value, edge-MLP input),
   agg_r = sum_k softmax_k(q . k / sqrt(d)) val   (per head; zero without a real slot),
-  v' = v + MLP_n(concat_r agg_r),   v'' = v' + FFN_n(LN(v')),
-  e' = e + W_2 ReLU(z + W_u LN(u)[src] + W_p DeltaPose)   (W_u LN(u) computed per node).
+  v' = v + MLP_n(concat_r agg_r),   v'' = v' + FFN_n(LN(v'))   (FFN: H -> W -> H),
+  e' = e + W_2 ReLU(z + W_u LN(u)[src] + W_p DeltaPose)   (H -> W -> H; W_u LN(u) per node).
 
-With ``aggregator="gcn"`` the attention becomes a masked mean of ``val`` (no query, no key).
-MLP and FFN widths are H (H -> H -> H); the per-slot cost is about 4 H^2 multiply-adds.
+Which u the edge update reads is ``edge_source``:
+
+* ``"previous"`` -- the paper's equations: u is the source's feature at the layer's input,
+  so a node's update reaches its neighbours' edges one layer later and the agents two
+  layers later;
+* ``"updated"`` -- u is the source's feature *after* this layer's node update, so
+  information moves one hop per layer (a departure from the paper, with the same
+  parameters per layer).
+
+With ``aggregator="gcn"`` (the paper's "GCN Function" ablation, Sec. 4.3, after LaneGCN)
+each in-edge feature goes through a per-relation MLP, the messages are summed over every
+in-edge of the destination, and the node is updated by a per-node-type MLP of
+[LN(sum), LN(v)] with a residual: v' = v + MLP_n(concat[LN(sum_r sum_k MLP_r(LN(e))), LN(v)]).
+
+Only what can reach the heads is computed and has parameters: ``plan_layers`` walks the
+layers backwards from the agent features the heads read (the last layer updates agents
+only; with ``"previous"`` the lane / sign updates of the second-to-last layer are unused
+too). The paper's width is ``mlp_ratio=4`` (the authors' release: 3H -> 4H -> H edge MLPs).
 """
 
 from __future__ import annotations
@@ -32,13 +48,14 @@ import jax.numpy as jnp
 
 from hdgt_jax.model.layers import MLP
 from hdgt_jax.ops.segment import (
-    masked_segment_mean,
     masked_segment_softmax,
+    masked_segment_sum,
     masked_segment_weighted_sum,
 )
-from hdgt_jax.types import EDGE_TYPES, EdgeType
+from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, EdgeType
 
 AGGREGATORS = ("attention", "gcn")
+EDGE_SOURCES = ("previous", "updated")
 LANE_LANE_TYPES = ("lane_next", "lane_prev", "lane_left", "lane_right")
 SHARED = "shared"
 
@@ -89,6 +106,82 @@ def build_relations(
     return tuple(relations)
 
 
+@dataclasses.dataclass(frozen=True)
+class LayerPlan:
+    """What one layer computes (everything else cannot reach the heads).
+
+    Attributes:
+      nodes: node types whose features the layer updates.
+      aggregate: relations (names) aggregated into those nodes.
+      update_edges: relations whose edge features the layer updates (a later layer reads
+        them); always a subset of ``aggregate``.
+    """
+
+    nodes: tuple[str, ...]
+    aggregate: tuple[str, ...]
+    update_edges: tuple[str, ...]
+
+
+def _sources(relations: Sequence[Relation]) -> set[str]:
+    return {s for r in relations for s in r.sources}
+
+
+def plan_layers(
+    relations: Sequence[Relation], num_layers: int, edge_source: str
+) -> tuple[LayerPlan, ...]:
+    """Liveness from the heads backwards: per layer, the updates that can reach them.
+
+    The heads read the agent features after the last layer. A layer that must output node
+    type n updates it (reading n's features and the edges of every relation into n); one that
+    must output relation r's edges updates them (reading r's edges and its sources' features:
+    at the layer's input for ``"previous"``, after the layer's node update for
+    ``"updated"``, which makes the layer update the sources too).
+    """
+    if edge_source not in EDGE_SOURCES:
+        raise ValueError(f"edge_source must be one of {EDGE_SOURCES}, got {edge_source!r}")
+    need_nodes, need_edges = {"agent"}, set()
+    plans = []
+    for _ in range(num_layers):
+        by_name = {r.name: r for r in relations}
+        nodes = set(need_nodes)
+        if edge_source == "updated":
+            nodes |= _sources([by_name[e] for e in need_edges])
+        aggregate = [r for r in relations if r.dst in nodes]
+        update = [r for r in relations if r.name in need_edges]
+        plans.append(
+            LayerPlan(
+                nodes=tuple(t for t in NODE_TYPES if t in nodes),
+                aggregate=tuple(r.name for r in aggregate),
+                update_edges=tuple(r.name for r in update),
+            )
+        )
+        need_nodes = nodes | (_sources(update) if edge_source == "previous" else set())
+        need_edges = {r.name for r in aggregate} | {r.name for r in update}
+    plans.reverse()
+    for plan in plans:
+        assert set(plan.update_edges) <= set(plan.aggregate), plan
+    return tuple(plans)
+
+
+def initial_edges(plans: Sequence[LayerPlan]) -> tuple[str, ...]:
+    """Relations whose initial (ViewShift) edge features the first layer reads."""
+    return tuple(dict.fromkeys(plans[0].aggregate + plans[0].update_edges))
+
+
+def unreachable_relations(relations: Sequence[Relation], plans: Sequence[LayerPlan]) -> list[str]:
+    """Relations that no layer aggregates: they cannot influence any output."""
+    used = {name for plan in plans for name in plan.aggregate}
+    return [r.name for r in relations if r.name not in used]
+
+
+def min_layers(relations: Sequence[Relation], edge_source: str, limit: int = 16) -> int:
+    """The smallest depth at which every relation reaches the heads."""
+    for depth in range(1, limit + 1):
+        if not unreachable_relations(relations, plan_layers(relations, depth, edge_source)):
+            return depth
+    raise ValueError(f"some relations reach no output even with {limit} layers")
+
+
 @flax.struct.dataclass
 class RelationInputs:
     """The fixed (layer-independent) inputs of one relation, slots of all parts concatenated.
@@ -121,92 +214,132 @@ class RelationBlock(nn.Module):
       hidden: H.
       num_heads: attention heads (H must be a multiple).
       aggregator: "attention" or "gcn".
-      update_edges: also produce the updated edge features (not needed in the last layer).
+      update_edges: the block also updates edge features (``update_edge``).
+      mlp_ratio: width of the edge MLP (and of the GCN message MLP) in units of H.
+      single_slot: every relation of the block has one slot per destination: the softmax
+        over at most one real slot is its mask whatever the scores, so there is no query
+        and no key (they could never get a gradient).
     """
 
     hidden: int
     num_heads: int
     aggregator: str
     update_edges: bool
+    mlp_ratio: int = 1
+    single_slot: bool = False
 
     def setup(self):
-        h = self.hidden
+        h, w = self.hidden, self.mlp_ratio * self.hidden
         attention = self.aggregator == "attention"
         self.edge_norm = nn.LayerNorm()
-        # Everything that reads the edge feature in one matmul: key, value, edge-MLP input.
-        self.edge_in = nn.Dense((2 if attention else 1) * h + (h if self.update_edges else 0))
-        if attention:
+        # Everything that reads the edge feature in one matmul: key and value (attention) or
+        # the message MLP's first layer (gcn), then the edge MLP's first layer.
+        agg_width = (h if self.single_slot else 2 * h) if attention else w
+        self.edge_in = nn.Dense(agg_width + (w if self.update_edges else 0))
+        if attention and not self.single_slot:
             self.query = nn.Dense(h, use_bias=False)
+        if not attention:
+            self.message_out = nn.Dense(h)
         if self.update_edges:
-            self.node_in = nn.Dense(h, use_bias=False)
-            self.pose_in = nn.Dense(h, use_bias=False)
+            self.node_in = nn.Dense(w, use_bias=False)
+            self.pose_in = nn.Dense(w, use_bias=False)
             self.edge_out = nn.Dense(h)
 
     def project_source(self, u_norm: chex.Array) -> chex.Array:
-        """Source-node part of the edge MLP's first layer, per node: [N_src, H] -> [N_src, H]."""
+        """Source-node part of the edge MLP's first layer, per node: [N_src, H] -> [N_src, W]."""
         return self.node_in(u_norm)
 
     def __call__(
-        self,
-        v_norm: chex.Array,
-        edge: chex.Array,
-        inputs: RelationInputs,
-        src_part: chex.Array | None,
+        self, v_norm: chex.Array, edge: chex.Array, inputs: RelationInputs
     ) -> tuple[chex.Array, chex.Array | None]:
-        """Aggregates the relation's slots for every destination and updates the slots.
+        """Aggregates the relation's slots for every destination.
 
         Args:
           v_norm: [N_dst, H] LayerNorm-ed destination features.
-          edge: [N_dst, K, H] edge features of the previous layer.
+          edge: [N_dst, K, H] edge features at the layer's input.
           inputs: mask and DeltaPose of the slots.
-          src_part: [N_dst, K, H] gathered ``project_source`` rows (None without edge update).
 
         Returns:
-          agg [N_dst, H] (zeros for a destination without a real slot) and the updated edge
-          features [N_dst, K, H] (None when ``update_edges`` is False).
+          agg [N_dst, H] (zeros for a destination without a real slot) and the edge-MLP
+          input z [N_dst, K, W] for ``update_edge`` (None when ``update_edges`` is False).
         """
         h = self.hidden
         n, k = inputs.mask.shape
         fused = self.edge_in(self.edge_norm(edge))
         if self.aggregator == "attention":
             d = h // self.num_heads
-            q = self.query(v_norm).reshape(n, self.num_heads, d)
-            key = fused[..., :h].reshape(n, k, self.num_heads, d)
-            val = fused[..., h : 2 * h].reshape(n, k, self.num_heads, d)
-            scores = jnp.einsum("nhd,nkhd->nkh", q, key) / math.sqrt(d)
-            weights = masked_segment_softmax(scores, inputs.mask)
+            if self.single_slot:
+                chex.assert_axis_dimension(inputs.mask, 1, 1)
+                val, rest = fused[..., :h], fused[..., h:]
+                weights = jnp.broadcast_to(inputs.mask[..., None], (n, k, self.num_heads))
+                weights = weights.astype(val.dtype)
+            else:
+                val, rest = fused[..., h : 2 * h], fused[..., 2 * h :]
+                q = self.query(v_norm).reshape(n, self.num_heads, d)
+                key = fused[..., :h].reshape(n, k, self.num_heads, d)
+                scores = jnp.einsum("nhd,nkhd->nkh", q, key) / math.sqrt(d)
+                weights = masked_segment_softmax(scores, inputs.mask)
+            val = val.reshape(n, k, self.num_heads, d)
             agg = masked_segment_weighted_sum(weights, val, inputs.mask).reshape(n, h)
-            rest = fused[..., 2 * h :]
         else:
-            agg = masked_segment_mean(fused[..., :h], inputs.mask)
-            rest = fused[..., h:]
-        if not self.update_edges:
-            return agg, None
-        hid = nn.relu(rest + src_part + self.pose_in(inputs.pose))
-        return agg, edge + self.edge_out(hid)
+            w = self.mlp_ratio * h
+            message = self.message_out(nn.relu(fused[..., :w]))
+            agg = masked_segment_sum(message, inputs.mask)
+            rest = fused[..., w:]
+        return agg, (rest if self.update_edges else None)
+
+    def update_edge(
+        self, edge: chex.Array, z: chex.Array, src_part: chex.Array, pose: chex.Array
+    ) -> chex.Array:
+        """e' = e + W_2 ReLU(z + src_part + W_p DeltaPose).
+
+        Args:
+          edge: [N_dst, K, H] edge features at the layer's input.
+          z: [N_dst, K, W] from ``__call__``.
+          src_part: [N_dst, K, W] gathered ``project_source`` rows of the source nodes.
+          pose: [N_dst, K, 4] DeltaPose.
+        """
+        return edge + self.edge_out(nn.relu(z + src_part + self.pose_in(pose)))
 
 
 class NodeUpdate(nn.Module):
     """v' = v + MLP(concat of per-relation aggregates); v'' = v' + FFN(LN(v'))."""
 
     hidden: int
+    mlp_ratio: int = 1
 
     @nn.compact
-    def __call__(self, v: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
-        """v: [N, H]; aggs: per relation [N, H] -> [N, H]."""
+    def __call__(self, v: chex.Array, v_norm: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
+        """v, v_norm: [N, H]; aggs: per relation [N, H] -> [N, H]."""
+        del v_norm  # the attention's query already read it
         v = v + MLP((self.hidden, self.hidden), name="combine")(jnp.concatenate(aggs, axis=-1))
-        return v + MLP((self.hidden, self.hidden), name="ffn")(nn.LayerNorm(name="ffn_norm")(v))
+        ffn = MLP((self.mlp_ratio * self.hidden, self.hidden), name="ffn")
+        return v + ffn(nn.LayerNorm(name="ffn_norm")(v))
+
+
+class GCNNodeUpdate(nn.Module):
+    """The GCN ablation's node update: v' = v + MLP(concat[LN(sum of aggregates), LN(v)])."""
+
+    hidden: int
+    mlp_ratio: int = 1
+
+    @nn.compact
+    def __call__(self, v: chex.Array, v_norm: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
+        """v, v_norm: [N, H]; aggs: per relation [N, H] (summed messages) -> [N, H]."""
+        total = nn.LayerNorm(name="agg_norm")(sum(aggs))
+        mlp = MLP((self.mlp_ratio * self.hidden, self.hidden), name="update")
+        return v + mlp(jnp.concatenate([total, v_norm], axis=-1))
 
 
 class HDGTLayer(nn.Module):
-    """One HDGT layer: all nodes and edges updated at once from the previous layer's values.
+    """One HDGT layer: the node and edge updates of its ``LayerPlan``.
 
     Attributes:
-      hidden, num_heads, aggregator: see ``RelationBlock``.
+      hidden, num_heads, aggregator, mlp_ratio: see ``RelationBlock``.
       relations: the model's relations (``build_relations``).
       heterogeneous: per-node-type LayerNorm/NodeUpdate parameters (else shared).
-      last: the last layer updates only agent nodes (the heads read nothing else), so it
-        has no edge update and no lane/sign update.
+      plan: what this layer updates (``plan_layers``).
+      edge_source: "previous" (the paper) or "updated"; see the module docstring.
     """
 
     hidden: int
@@ -214,7 +347,9 @@ class HDGTLayer(nn.Module):
     aggregator: str
     relations: tuple[Relation, ...]
     heterogeneous: bool
-    last: bool
+    plan: LayerPlan
+    edge_source: str = "previous"
+    mlp_ratio: int = 1
 
     @nn.compact
     def __call__(
@@ -223,54 +358,76 @@ class HDGTLayer(nn.Module):
         edges: Mapping[str, chex.Array],
         inputs: Mapping[str, RelationInputs],
     ) -> tuple[dict[str, chex.Array], dict[str, chex.Array]]:
-        """Updates every node and edge from the previous layer's values.
+        """Updates the planned nodes and edges.
 
         Args:
-          nodes: node type -> [N, H].
-          edges: relation name -> [N_dst, K, H].
+          nodes: node type -> [N, H], the layer's input (at least what the plan reads).
+          edges: relation name -> [N_dst, K, H] (at least what the plan reads).
           inputs: relation name -> its masks, DeltaPoses and source indices.
 
         Returns:
-          The updated nodes (only "agent" in the last layer) and edges (none in the last
-          layer).
+          The updated nodes (``plan.nodes``) and edges (``plan.update_edges``).
         """
-        node_group = (lambda t: t) if self.heterogeneous else (lambda t: SHARED)
-        relations = [r for r in self.relations if not self.last or r.dst == "agent"]
-        # Without an edge update only destinations read the normalised features.
-        used = {r.dst for r in relations} | (set() if self.last else set(nodes))
-        used_types = [t for t in nodes if t in used]
-        norms = {
-            g: nn.LayerNorm(name=f"norm_{g}")
-            for g in dict.fromkeys(node_group(t) for t in used_types)
-        }
-        normed = {t: norms[node_group(t)](nodes[t]) for t in used_types}
+        group = (lambda t: t) if self.heterogeneous else (lambda t: SHARED)
+        by_name = {r.name: r for r in self.relations}
+        aggregated = [by_name[n] for n in self.plan.aggregate]
+        updated = [by_name[n] for n in self.plan.update_edges]
+        read = set(self.plan.nodes)
+        if self.edge_source == "previous":
+            read |= _sources(updated)
+        read_types = [t for t in NODE_TYPES if t in read]
+        norms = {g: nn.LayerNorm(name=f"norm_{g}") for g in dict.fromkeys(map(group, read_types))}
+        normed = {t: norms[group(t)](nodes[t]) for t in read_types}
 
+        updating_groups = {r.group for r in updated}
+        # Slot counts are static shapes, known while tracing.
+        multi_slot_groups = {r.group for r in aggregated if inputs[r.name].mask.shape[1] > 1}
         blocks = {
             g: RelationBlock(
-                self.hidden, self.num_heads, self.aggregator, not self.last, name=f"rel_{g}"
+                self.hidden,
+                self.num_heads,
+                self.aggregator,
+                g in updating_groups,
+                self.mlp_ratio,
+                single_slot=g not in multi_slot_groups,
+                name=f"rel_{g}",
             )
-            for g in dict.fromkeys(r.group for r in relations)
+            for g in dict.fromkeys(r.group for r in aggregated)
         }
-        projected: dict[tuple[str, str], chex.Array] = {}
         aggs: dict[str, list[chex.Array]] = {}
-        new_edges: dict[str, chex.Array] = {}
-        for r in relations:
-            block = blocks[r.group]
-            src_part = None
-            if not self.last:
-                for s in r.sources:
-                    if (r.group, s) not in projected:
-                        projected[(r.group, s)] = block.project_source(normed[s])
-                per_node = {s: projected[(r.group, s)] for s in r.sources}
-                src_part = gather_sources(per_node, r, inputs[r.name].src)
-            agg, edge = block(normed[r.dst], edges[r.name], inputs[r.name], src_part)
+        edge_mlp_in: dict[str, chex.Array] = {}
+        for r in aggregated:
+            agg, z = blocks[r.group](normed[r.dst], edges[r.name], inputs[r.name])
             aggs.setdefault(r.dst, []).append(agg)
-            if edge is not None:
-                new_edges[r.name] = edge
+            if r.name in self.plan.update_edges:
+                edge_mlp_in[r.name] = z
 
+        update_cls = NodeUpdate if self.aggregator == "attention" else GCNNodeUpdate
         updates = {
-            g: NodeUpdate(self.hidden, name=f"node_{g}")
-            for g in dict.fromkeys(node_group(t) for t in aggs)
+            g: update_cls(self.hidden, self.mlp_ratio, name=f"node_{g}")
+            for g in dict.fromkeys(map(group, self.plan.nodes))
         }
-        new_nodes = {t: updates[node_group(t)](nodes[t], a) for t, a in aggs.items()}
+        new_nodes = {t: updates[group(t)](nodes[t], normed[t], aggs[t]) for t in self.plan.nodes}
+
+        if self.edge_source == "previous":
+            src_feats = normed
+        else:
+            src_types = [t for t in NODE_TYPES if t in _sources(updated)]
+            src_norms = {
+                g: nn.LayerNorm(name=f"norm_updated_{g}")
+                for g in dict.fromkeys(map(group, src_types))
+            }
+            src_feats = {t: src_norms[group(t)](new_nodes[t]) for t in src_types}
+        projected: dict[tuple[str, str], chex.Array] = {}
+        new_edges: dict[str, chex.Array] = {}
+        for r in updated:
+            block = blocks[r.group]
+            for s in r.sources:
+                if (r.group, s) not in projected:
+                    projected[(r.group, s)] = block.project_source(src_feats[s])
+            per_node = {s: projected[(r.group, s)] for s in r.sources}
+            src_part = gather_sources(per_node, r, inputs[r.name].src)
+            new_edges[r.name] = block.update_edge(
+                edges[r.name], edge_mlp_in[r.name], src_part, inputs[r.name].pose
+            )
         return new_nodes, new_edges

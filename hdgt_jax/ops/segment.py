@@ -40,22 +40,19 @@ def masked_segment_softmax(scores: chex.Array, mask: chex.Array) -> chex.Array:
     return expd / jnp.where(denom > 0, denom, 1.0)
 
 
-def masked_segment_mean(values: chex.Array, mask: chex.Array) -> chex.Array:
-    """Mean of the real slots of every destination row.
+def masked_segment_sum(values: chex.Array, mask: chex.Array) -> chex.Array:
+    """Sum of the real slots of every destination row (the GCN ablation's aggregation).
 
     Args:
       values: float [N, K, ...] per-slot values.
-      mask: bool [N, K] real slots.
+      mask: bool [N, K] real slots; padded values are dropped with a select (no ``0 * inf``).
 
     Returns:
-      float [N, ...]: the mean over real slots; zeros for rows without a real slot.
+      float [N, ...]: the sum over real slots; zeros for rows without a real slot.
     """
     chex.assert_shape(mask, values.shape[:2])
     m = mask.reshape(mask.shape + (1,) * (values.ndim - 2))
-    total = jnp.sum(jnp.where(m, values, 0.0), axis=1)
-    count = jnp.sum(mask, axis=1).astype(values.dtype)
-    count = count.reshape(count.shape + (1,) * (values.ndim - 2))
-    return total / jnp.maximum(count, 1.0)
+    return jnp.sum(jnp.where(m, values, 0.0), axis=1)
 
 
 def masked_segment_weighted_sum(
