@@ -37,8 +37,8 @@ DEFAULT_SLOTS: Mapping[str, int] = {
     "agent2sign": 2,
     "lane_next": 2,
     "lane_prev": 2,
-    "lane_left": 1,
-    "lane_right": 1,
+    "lane_left": 2,
+    "lane_right": 2,
 }
 
 

@@ -231,6 +231,23 @@ def test_node_truncation_keeps_targets_and_nearest_and_counts_cuts(seed):
             assert dist(all_refs[is_kept_nt]).max() <= dist(all_refs[cut]).min() + 1e-6
 
 
+def test_truncation_keeps_the_ego_agent():
+    scene = random_scene(21, num_agents=20)
+    a = scene.agents
+    d = np.linalg.norm(
+        a.xy[:, scene.current_step] - a.xy[a.is_target, scene.current_step][0], axis=-1
+    )
+    # The non-target agent farthest from the first target is the ego: padding keeps it.
+    candidates = np.flatnonzero(~a.is_target & a.valid[:, scene.current_step])
+    ego = candidates[np.argmax(d[candidates])]
+    scene = _agents_with(scene, is_ego=np.arange(a.num) == ego)
+    g = _graph64(scene)
+    assert int(g.num_truncated["agents"]) > 0
+    row = np.flatnonzero(g.agent_id == a.ids[ego])
+    assert len(row) == 1 and g.agent_is_ego[row[0]] and g.agent_is_ego.sum() == 1
+    assert not _graph64(random_scene(21, num_agents=20)).agent_is_ego.any()
+
+
 def test_too_many_targets_is_an_error():
     scene = random_scene(5, num_agents=12)
     a = dataclasses.replace(
@@ -453,6 +470,18 @@ def _bad_cases():
         "nan coordinate": (_agents_with(s, xy=nan_xy), "agents.xy"),
         "inf heading": (_agents_with(s, heading=inf_heading), "agents.heading"),
         "unknown agent type": (_agents_with(s, types=bad_types), "agents.types"),
+        "two egos": (_agents_with(s, is_ego=np.arange(5) < 2), "agents.is_ego"),
+        "ego as integers": (_agents_with(s, is_ego=np.eye(5, dtype=int)[0]), "agents.is_ego"),
+        "ego unseen now": (
+            _agents_with(
+                s,
+                is_ego=np.arange(5) == 0,
+                valid=np.where(
+                    np.arange(a.num_steps) == s.current_step, np.arange(5)[:, None] > 0, a.valid
+                ),
+            ),
+            "agents.is_ego",
+        ),
         "short lane": (
             dataclasses.replace(
                 s,

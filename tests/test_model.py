@@ -20,15 +20,26 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdgt_jax.losses import winner_take_all_loss
-from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()
-BASE = dict(hidden=16, num_layers=2, num_heads=2, num_modes=3, num_future=SIZES.future)
+# Two layers with edge_source="updated" is the shallowest model in which every relation
+# reaches the heads.
+BASE = dict(
+    hidden=16,
+    num_layers=2,
+    edge_source="updated",
+    num_heads=2,
+    num_modes=3,
+    num_future=SIZES.future,
+)
 SWITCHES = {
     "default": {},
+    # The paper's equations need a third layer; with the paper's FFN / edge-MLP width ratio.
+    "paper_edges": {"num_layers": 3, "edge_source": "previous", "mlp_ratio": 2},
     "fixed_frame": {"frame": "fixed"},
     "no_map": {"use_map": False},
     "homogeneous": {"heterogeneous": False},
@@ -40,7 +51,7 @@ SWITCHES = {
 
 @functools.cache
 def model_and_params(switch: str) -> tuple[HDGT, dict]:
-    model = HDGT(**BASE, **SWITCHES[switch])
+    model = HDGT(**{**BASE, **SWITCHES[switch]})
     return model, gf.random_params(model, gf.random_graph(0, SIZES), seed=1)
 
 
@@ -95,25 +106,46 @@ def test_switches_change_the_parameter_tree():
     assert {f"rel_{e}" for e in ("agent2agent", "lane_next", "sign2agent")} <= set(
         default["layer_0"]
     )
+    # edge_source="updated": layer 0's edge updates read LayerNorm-ed updated nodes.
+    assert {f"norm_updated_{t}" for t in NODE_TYPES} <= set(default["layer_0"])
+    # Only the edges a later layer reads are updated: those into agents.
+    assert "edge_out" in default["layer_0"]["rel_lane2agent"]
+    assert "edge_out" not in default["layer_0"]["rel_lane_next"]
     # The last layer updates agents only: no lane/sign node update, no edge update.
-    assert set(default["layer_1"]) == {
-        "norm_agent",
-        "node_agent",
-        "rel_agent2agent",
-        "rel_lane2agent",
-        "rel_sign2agent",
-    }
+    agent_relations = {"rel_agent2agent", "rel_lane2agent", "rel_sign2agent"}
+    assert set(default["layer_1"]) == {"norm_agent", "node_agent"} | agent_relations
     assert "edge_out" not in default["layer_1"]["rel_agent2agent"]
+    # The paper's equations: the second-to-last layer's edge updates read the layer's input
+    # lane / sign features, and updating lanes / signs there could not reach the heads.
+    paper = tree("paper_edges")
+    assert set(paper["layer_1"]) == {"norm_agent", "norm_lane", "norm_sign", "node_agent"} | (
+        agent_relations
+    )
+    assert "node_lane" in paper["layer_0"] and "node_sign" in paper["layer_0"]
+    assert paper["layer_0"]["node_agent"]["ffn"]["dense_0"]["kernel"].shape == (16, 32)
     no_map = tree("no_map")
     assert "lane_encoder" not in no_map and "sign_encoder" not in no_map
-    assert set(no_map["layer_0"]) == {"norm_agent", "node_agent", "rel_agent2agent"}
+    assert set(no_map["layer_0"]) == {
+        "norm_agent",
+        "norm_updated_agent",
+        "node_agent",
+        "rel_agent2agent",
+    }
     merged = tree("merged_lanes_gcn")["layer_0"]
     assert "rel_lane2lane" in merged and "rel_lane_next" not in merged
     homogeneous = tree("homogeneous")
-    assert set(homogeneous["layer_0"]) == {"norm_shared", "node_shared", "rel_shared"}
+    assert set(homogeneous["layer_0"]) == {
+        "norm_shared",
+        "norm_updated_shared",
+        "node_shared",
+        "rel_shared",
+    }
     assert homogeneous["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == 1
     assert default["heads"]["head"]["regression"]["dense_0"]["kernel"].shape[0] == len(AgentType)
     assert "query" not in merged["rel_agent2agent"]
+    # GCN: a message MLP per relation and an MLP node update of [sum, old feature], no FFN.
+    assert "message_out" in merged["rel_agent2agent"]
+    assert set(merged["node_agent"]) == {"agg_norm", "update"}
 
 
 def test_jit_matches_no_jit():
@@ -132,7 +164,14 @@ def test_jit_matches_no_jit():
         future=4,
         slots={e: 2 for e in EDGE_TYPES},
     )
-    model = HDGT(hidden=8, num_layers=2, num_heads=2, num_modes=2, num_future=sizes.future)
+    model = HDGT(
+        hidden=8,
+        num_layers=2,
+        edge_source="updated",
+        num_heads=2,
+        num_modes=2,
+        num_future=sizes.future,
+    )
     graph = gf.random_graph(3, sizes)
     params = gf.random_params(model, graph, seed=2)
     eager = model.apply(params, graph)
@@ -239,6 +278,7 @@ def test_gradients_finite_and_zero_for_padding_only_parameters():
         assert all_zero(grads[layer]["rel_sign2agent"])
     assert all_zero(grads["layer_0"]["rel_agent2sign"])
     assert all_zero(grads["layer_0"]["node_sign"])
+    assert all_zero(grads["layer_0"]["norm_updated_sign"])
     # Per-type parameter sets of types that only padded agents have.
     unused = slice(int(AgentType.CYCLIST), None)
     assert all_zero(jax.tree.map(lambda x: x[unused], grads["heads"]))
@@ -255,9 +295,9 @@ def test_destination_without_real_slot_aggregates_zeros(aggregator):
     block = RelationBlock(h, 2, aggregator, update_edges=False)
     v = rng.normal(size=(n, h)).astype(np.float32)
     e = rng.normal(size=(n, k, h)).astype(np.float32)
-    params = gf.random_params(block, v, e, inputs, None)
-    agg, edge = jax.jit(block.apply)(params, v, e, inputs, None)
-    assert edge is None
+    params = gf.random_params(block, v, e, inputs)
+    agg, edge_mlp_in = jax.jit(block.apply)(params, v, e, inputs)
+    assert edge_mlp_in is None
     assert np.all(np.asarray(agg)[~mask.any(1)] == 0.0)
     assert np.all(np.abs(np.asarray(agg)[mask.any(1)]).sum(-1) > 0)
 
@@ -269,6 +309,51 @@ def test_invalid_switch_values_raise():
         HDGT(aggregator="max")
     with pytest.raises(ValueError, match="num_heads"):
         HDGT(hidden=30, num_heads=4)
+    with pytest.raises(ValueError, match="edge_source"):
+        HDGT(edge_source="next")
+    with pytest.raises(ValueError, match="mlp_ratio"):
+        HDGT(mlp_ratio=0)
     with pytest.raises(ValueError, match="one scene"):
         model, params = model_and_params("default")
         model.apply(params, collate([gf.random_graph(0, SIZES)] * 2))
+
+
+def test_a_depth_at_which_a_relation_cannot_reach_the_heads_is_refused():
+    # The paper's equations with two layers: the lane-lane, agent->lane and agent->sign
+    # relations (and every lane / sign update) cannot influence the agents' outputs.
+    with pytest.raises(ValueError, match=r"lane_next.*num_layers=3.*allow_unreachable"):
+        HDGT(num_layers=2, edge_source="previous")
+    with pytest.raises(ValueError, match=r"lane_next.*num_layers=2"):
+        HDGT(num_layers=1, edge_source="updated")
+    HDGT(num_layers=3, edge_source="previous")
+    HDGT(num_layers=2, edge_source="updated")
+    HDGT(num_layers=1, use_map=False)  # agent2agent alone reaches at any depth
+    with pytest.warns(UserWarning, match="lane_next"):
+        model = HDGT(**{**BASE, "num_layers": 1}, allow_unreachable=True)
+        # Nothing that cannot reach the heads is built: no lane / sign update, no lane
+        # relation (flax re-creates the module while initialising: the warning repeats).
+        params = gf.random_params(model, gf.random_graph(0, SIZES), seed=1)["params"]
+    assert set(params["layer_0"]) == {
+        "norm_agent",
+        "node_agent",
+        "rel_agent2agent",
+        "rel_lane2agent",
+        "rel_sign2agent",
+    }
+    assert set(params) >= {"view_shift_lane", "lane_encoder"}  # lane2agent still reads them
+
+
+def test_fixed_frame_centres_the_scene_on_the_ego_agent():
+    graph = gf.random_graph(12, SIZES)
+    ego = int(np.argmax(graph.agent_is_ego))
+    first_target = int(np.argmax(graph.agent_is_target))
+    assert ego != first_target  # the factory's seed 12 makes them differ
+    assert int(fixed_frame_origin(graph)) == ego
+    no_ego = graph.replace(agent_is_ego=np.zeros_like(graph.agent_is_ego))
+    assert int(fixed_frame_origin(no_ego)) == first_target
+    on_target = graph.replace(agent_is_ego=np.arange(SIZES.max_agents) == first_target)
+    # The fixed-frame model depends on which agent is the origin; the relative one does not.
+    fixed = run("fixed_frame", graph)[0]
+    assert not np.allclose(fixed, run("fixed_frame", no_ego)[0], atol=1e-4)
+    np.testing.assert_array_equal(run("fixed_frame", on_target)[0], run("fixed_frame", no_ego)[0])
+    np.testing.assert_array_equal(run("default", graph)[0], run("default", no_ego)[0])

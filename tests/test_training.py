@@ -38,7 +38,9 @@ GRAPH_CONFIG = GraphConfig(
         "lane_right": 1,
     },
 )
-MODEL = HDGT(hidden=32, num_layers=2, num_heads=4, num_modes=6, num_future=30)
+MODEL = HDGT(
+    hidden=32, num_layers=2, edge_source="updated", num_heads=4, num_modes=6, num_future=30
+)
 NUM_STEPS = 300
 
 

@@ -199,7 +199,7 @@ class HDGT(nn.Module):
                 f"{message}; use that depth, or set allow_unreachable=True (e.g. for a depth "
                 "ablation)."
             )
-        warnings.warn(message + ".", UserWarning, stacklevel=3)
+        warnings.warn(message + ".", UserWarning, stacklevel=1)
 
     @nn.compact
     def __call__(self, graph: SceneGraph) -> tuple[chex.Array, chex.Array]:
@@ -246,6 +246,9 @@ class HDGT(nn.Module):
             node_masks["sign"] = graph.sign_mask
         inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
         edges = self._view_shift(nodes, [by_name[n] for n in first], inputs)
+        # Edge features entering every layer, then leaving the last one (for tests and
+        # inspection: ``apply(..., mutable="intermediates")``; a no-op otherwise).
+        self.sow("intermediates", "edges", edges)
 
         for i, plan in enumerate(plans):
             nodes, edges = HDGTLayer(
@@ -259,6 +262,7 @@ class HDGT(nn.Module):
                 self.mlp_ratio,
                 name=f"layer_{i}",
             )(nodes, edges, inputs)
+            self.sow("intermediates", "edges", edges)
 
         agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
         traj, logits = TypedHeads(

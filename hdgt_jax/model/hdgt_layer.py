@@ -216,9 +216,10 @@ class RelationBlock(nn.Module):
       aggregator: "attention" or "gcn".
       update_edges: the block also updates edge features (``update_edge``).
       mlp_ratio: width of the edge MLP (and of the GCN message MLP) in units of H.
-      single_slot: every relation of the block has one slot per destination: the softmax
-        over at most one real slot is its mask whatever the scores, so there is no query
-        and no key (they could never get a gradient).
+
+    The parameters do not depend on the slot count (padding changes no output). A relation
+    capped at one slot per destination has a softmax over at most one real slot, which is
+    1 whatever the scores: its query and key get no gradient; give it two slots or more.
     """
 
     hidden: int
@@ -226,7 +227,6 @@ class RelationBlock(nn.Module):
     aggregator: str
     update_edges: bool
     mlp_ratio: int = 1
-    single_slot: bool = False
 
     def setup(self):
         h, w = self.hidden, self.mlp_ratio * self.hidden
@@ -234,11 +234,10 @@ class RelationBlock(nn.Module):
         self.edge_norm = nn.LayerNorm()
         # Everything that reads the edge feature in one matmul: key and value (attention) or
         # the message MLP's first layer (gcn), then the edge MLP's first layer.
-        agg_width = (h if self.single_slot else 2 * h) if attention else w
-        self.edge_in = nn.Dense(agg_width + (w if self.update_edges else 0))
-        if attention and not self.single_slot:
+        self.edge_in = nn.Dense((2 * h if attention else w) + (w if self.update_edges else 0))
+        if attention:
             self.query = nn.Dense(h, use_bias=False)
-        if not attention:
+        else:
             self.message_out = nn.Dense(h)
         if self.update_edges:
             self.node_in = nn.Dense(w, use_bias=False)
@@ -268,19 +267,13 @@ class RelationBlock(nn.Module):
         fused = self.edge_in(self.edge_norm(edge))
         if self.aggregator == "attention":
             d = h // self.num_heads
-            if self.single_slot:
-                chex.assert_axis_dimension(inputs.mask, 1, 1)
-                val, rest = fused[..., :h], fused[..., h:]
-                weights = jnp.broadcast_to(inputs.mask[..., None], (n, k, self.num_heads))
-                weights = weights.astype(val.dtype)
-            else:
-                val, rest = fused[..., h : 2 * h], fused[..., 2 * h :]
-                q = self.query(v_norm).reshape(n, self.num_heads, d)
-                key = fused[..., :h].reshape(n, k, self.num_heads, d)
-                scores = jnp.einsum("nhd,nkhd->nkh", q, key) / math.sqrt(d)
-                weights = masked_segment_softmax(scores, inputs.mask)
-            val = val.reshape(n, k, self.num_heads, d)
+            q = self.query(v_norm).reshape(n, self.num_heads, d)
+            key = fused[..., :h].reshape(n, k, self.num_heads, d)
+            val = fused[..., h : 2 * h].reshape(n, k, self.num_heads, d)
+            scores = jnp.einsum("nhd,nkhd->nkh", q, key) / math.sqrt(d)
+            weights = masked_segment_softmax(scores, inputs.mask)
             agg = masked_segment_weighted_sum(weights, val, inputs.mask).reshape(n, h)
+            rest = fused[..., 2 * h :]
         else:
             w = self.mlp_ratio * h
             message = self.message_out(nn.relu(fused[..., :w]))
@@ -380,8 +373,6 @@ class HDGTLayer(nn.Module):
         normed = {t: norms[group(t)](nodes[t]) for t in read_types}
 
         updating_groups = {r.group for r in updated}
-        # Slot counts are static shapes, known while tracing.
-        multi_slot_groups = {r.group for r in aggregated if inputs[r.name].mask.shape[1] > 1}
         blocks = {
             g: RelationBlock(
                 self.hidden,
@@ -389,7 +380,6 @@ class HDGTLayer(nn.Module):
                 self.aggregator,
                 g in updating_groups,
                 self.mlp_ratio,
-                single_slot=g not in multi_slot_groups,
                 name=f"rel_{g}",
             )
             for g in dict.fromkeys(r.group for r in aggregated)
