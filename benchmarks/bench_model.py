@@ -2,6 +2,7 @@
 
 Usage (from the repository root; the graphs come from ``tests/graph_factory.py``):
   PYTHONPATH=. python benchmarks/bench_model.py params            # hidden 128, 3/6 layers
+  PYTHONPATH=. python benchmarks/bench_model.py params --hidden 64 --mlp-ratios 1,2,4
   PYTHONPATH=. python benchmarks/bench_model.py time [--layers 3] # forward / train step
 
 Timings use random graphs with the default ``GraphConfig`` sizes (64 agents, 128 lanes,
@@ -30,17 +31,25 @@ def count_params(params) -> int:
     return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
 
 
-def param_table(hidden: int = 128) -> None:
+def param_table(hidden: int = 128, mlp_ratios=(1,), edge_source: str = "previous") -> None:
     """Parameter counts (no compilation: shapes only)."""
     for history, future in ((10, 30), (11, 80)):
         graph = gf.random_graph(0, gf.Sizes(history=history, future=future))
-        for layers in (3, 6):
-            model = HDGT(hidden=hidden, num_layers=layers, num_modes=6, num_future=future)
+        for layers, ratio in ((n, r) for n in (3, 6) for r in mlp_ratios):
+            model = HDGT(
+                hidden=hidden,
+                num_layers=layers,
+                num_modes=6,
+                num_future=future,
+                edge_source=edge_source,
+                mlp_ratio=ratio,
+            )
             params = jax.eval_shape(model.init, jax.random.key(0), graph)["params"]
             parts = {k: count_params(v) for k, v in params.items()}
             layer_total = sum(v for k, v in parts.items() if k.startswith("layer_"))
             print(
-                f"hidden {hidden}, {layers} layers, K=6, F={future}: "
+                f"hidden {hidden}, {layers} layers, mlp_ratio {ratio}, {edge_source}, K=6, "
+                f"F={future}: "
                 f"{count_params(params) / 1e6:.2f} M  (layers {layer_total / 1e6:.2f} M, "
                 f"agent encoder {parts['agent_encoder'] / 1e6:.2f} M, "
                 f"heads {parts['heads'] / 1e6:.2f} M)"
@@ -107,9 +116,12 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, default=128)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--mlp-ratios", default="1", help="comma-separated, e.g. 1,2,4")
+    parser.add_argument("--edge-source", default="previous", choices=("previous", "updated"))
     args = parser.parse_args()
     if args.what == "params":
-        param_table(args.hidden)
+        ratios = tuple(int(r) for r in args.mlp_ratios.split(","))
+        param_table(args.hidden, ratios, args.edge_source)
     else:
         time_model(args.layers, args.hidden, args.batch, args.repeats)
 

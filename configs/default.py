@@ -61,6 +61,9 @@ def get_config() -> ml_collections.ConfigDict:
     # paper's equations) or "updated" (after the layer's node update: one hop per layer).
     config.model.edge_source = "previous"
     config.model.mlp_ratio = 1  # node FFN / edge MLP width in units of hidden (paper: 4)
+    # A depth at which some relation cannot reach the heads is an error unless this is set
+    # (depth ablations): then the model warns and builds nothing for those relations.
+    config.model.allow_unreachable = False
     config.model.frame = "relative"  # ablation: "fixed" (one scene frame)
     config.model.use_map = True
     config.model.heterogeneous = True
