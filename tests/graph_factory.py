@@ -42,6 +42,13 @@ DEFAULT_SLOTS: Mapping[str, int] = {
 }
 
 
+# A tiny HDGT for property tests (add ``num_future``): two layers with edge_source="updated"
+# are the shallowest model in which every relation reaches the heads.
+TINY_MODEL: Mapping[str, object] = dict(
+    hidden=16, num_layers=2, edge_source="updated", num_heads=2, num_modes=3
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class Sizes:
     """Real node counts, padded sizes and per-edge-type slot counts of a random scene."""

@@ -17,14 +17,7 @@ from hdgt_jax.types import Prediction, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()
-MODEL = HDGT(
-    hidden=16,
-    num_layers=2,
-    edge_source="updated",
-    num_heads=2,
-    num_modes=3,
-    num_future=SIZES.future,
-)
+MODEL = HDGT(**gf.TINY_MODEL, num_future=SIZES.future)
 
 
 @functools.cache

@@ -26,16 +26,7 @@ from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()
-# Two layers with edge_source="updated" is the shallowest model in which every relation
-# reaches the heads.
-BASE = dict(
-    hidden=16,
-    num_layers=2,
-    edge_source="updated",
-    num_heads=2,
-    num_modes=3,
-    num_future=SIZES.future,
-)
+BASE = dict(gf.TINY_MODEL, num_future=SIZES.future)
 SWITCHES = {
     "default": {},
     # The paper's equations need a third layer; with the paper's FFN / edge-MLP width ratio.
@@ -164,14 +155,7 @@ def test_jit_matches_no_jit():
         future=4,
         slots={e: 2 for e in EDGE_TYPES},
     )
-    model = HDGT(
-        hidden=8,
-        num_layers=2,
-        edge_source="updated",
-        num_heads=2,
-        num_modes=2,
-        num_future=sizes.future,
-    )
+    model = HDGT(**{**gf.TINY_MODEL, "hidden": 8, "num_modes": 2}, num_future=sizes.future)
     graph = gf.random_graph(3, sizes)
     params = gf.random_params(model, graph, seed=2)
     eager = model.apply(params, graph)

@@ -66,14 +66,7 @@ EGO_ROW = 5
 MAP_EDGE_TYPES = tuple(e for e in EDGE_TYPES if e != "agent2agent")
 LANE_TOPOLOGY = ("lane_next", "lane_prev", "lane_left", "lane_right")
 
-BASE = dict(
-    hidden=16,
-    num_layers=2,
-    edge_source="updated",
-    num_heads=2,
-    num_modes=3,
-    num_future=SIZES.future,
-)
+BASE = dict(gf.TINY_MODEL, num_future=SIZES.future)
 SWITCHES = {
     "fixed_frame": {"frame": "fixed"},
     "no_map": {"use_map": False},
