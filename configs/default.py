@@ -42,10 +42,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.max_in_edges.agent2lane = 4
     config.data.max_in_edges.agent2sign = 4
     # Lane-lane relations are sparse: a lane piece has about one successor / predecessor.
+    # Two slots even for left / right: a piece can overlap two pieces of its neighbour, and
+    # with one slot the softmax is 1 whatever the scores (its query would never learn).
     config.data.max_in_edges.lane_next = 2
     config.data.max_in_edges.lane_prev = 2
-    config.data.max_in_edges.lane_left = 1
-    config.data.max_in_edges.lane_right = 1
+    config.data.max_in_edges.lane_left = 2
+    config.data.max_in_edges.lane_right = 2
     # Adaptive radius buffers per agent type, m (paper Sec. 4.1.3).
     config.data.radius_buffer_m = ml_collections.ConfigDict(
         dict(vehicle=30.0, pedestrian=10.0, cyclist=20.0, other=10.0)
