@@ -1,6 +1,6 @@
 """Default configuration: HDGT on synthetic INTERACTION-like scenes, sized for a laptop CPU.
 
-``python train.py --workdir DIR`` with this file runs in about 5 minutes on 2 CPU cores
+``python train.py --workdir DIR`` with this file runs in about 8 minutes on 2 CPU cores
 (preprocessing and compilation included) and ends far below the constant-velocity baseline
 it prints at the start (numbers in the README). Paper-sized runs override the model and
 data sections (hidden 128, 3-6 layers, batch 64, 30 epochs); dataset configs import this
@@ -60,8 +60,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.num_heads = 4
     config.model.num_modes = 6
     # What a layer's edge update reads of its source node: "previous" (the layer's input, the
-    # paper's equations) or "updated" (after the layer's node update: one hop per layer).
-    config.model.edge_source = "previous"
+    # paper's equations; every relation reaches the heads from 3 layers) or "updated" (after
+    # the layer's node update: one hop per layer, from 2 layers; measured better, README).
+    config.model.edge_source = "updated"
     config.model.mlp_ratio = 1  # node FFN / edge MLP width in units of hidden (paper: 4)
     # A depth at which some relation cannot reach the heads is an error unless this is set
     # (depth ablations): then the model warns and builds nothing for those relations.

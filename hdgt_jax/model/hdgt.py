@@ -131,7 +131,8 @@ class HDGT(nn.Module):
       aggregator: "attention" or "gcn".
       edge_source: what a layer's edge update reads of its source node: "previous" (the
         layer's input, the paper's equations) or "updated" (after the layer's node update:
-        one hop per layer); see ``hdgt_layer``.
+        one hop per layer; measured better on the synthetic val split, see the README);
+        see ``hdgt_layer``.
       mlp_ratio: width of the node FFNs and edge MLPs in units of ``hidden`` (the paper and
         the authors' release: 4).
       allow_unreachable: build a model in which some relation cannot reach the heads (too
@@ -149,7 +150,7 @@ class HDGT(nn.Module):
     heterogeneous: bool = True
     merge_lane_edges: bool = False
     aggregator: str = "attention"
-    edge_source: str = "previous"
+    edge_source: str = "updated"
     mlp_ratio: int = 1
     allow_unreachable: bool = False
 

@@ -341,7 +341,7 @@ class HDGTLayer(nn.Module):
     relations: tuple[Relation, ...]
     heterogeneous: bool
     plan: LayerPlan
-    edge_source: str = "previous"
+    edge_source: str = "updated"
     mlp_ratio: int = 1
 
     @nn.compact
