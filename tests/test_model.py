@@ -79,7 +79,9 @@ def test_factory_graphs_are_valid():
     gf.random_batch([0, 1], SIZES).validate()
 
 
-@pytest.mark.parametrize("switch", list(SWITCHES))
+# (The paper_edges model's outputs are checked, finite, by the sensitivity suite, which
+# compiles it anyway.)
+@pytest.mark.parametrize("switch", [s for s in SWITCHES if s != "paper_edges"])
 def test_output_shapes_and_finite(switch):
     traj, logits = run(switch, gf.random_graph(0, SIZES))
     a, k, f = SIZES.max_agents, BASE["num_modes"], BASE["num_future"]

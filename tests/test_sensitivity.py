@@ -71,8 +71,9 @@ SWITCHES = {
     "fixed_frame": {"frame": "fixed"},
     "no_map": {"use_map": False},
     "homogeneous": {"heterogeneous": False},
-    "merged_lane_edges": {"merge_lane_edges": True},
-    "gcn": {"aggregator": "gcn"},
+    # Two switches that touch different code (slot concatenation, aggregation) share one
+    # model, which saves a compilation.
+    "merged_lane_edges_gcn": {"merge_lane_edges": True, "aggregator": "gcn"},
     "paper_edges": {"num_layers": 3, "edge_source": "previous", "mlp_ratio": 4},
     # A depth ablation: at one layer the lane topology and the agent -> map relations cannot
     # reach the heads (the model warns and builds nothing for them).
@@ -270,7 +271,9 @@ def test_the_probe_batch_has_every_type_and_padding_of_every_kind():
 def test_every_input_group_changes_the_targets_outputs(name):
     p = probe(name)
     base = p.outputs(p.graph)
-    (_, _), (_, dgraph) = p.fn(p.params, p.graph)
+    (_, _), (dparams, dgraph) = p.fn(p.params, p.graph)
+    assert np.isfinite(base[0]).all() and np.isfinite(base[1]).all(), name
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(dparams)), name
     inert = inert_groups(p.model)
     for i, group in enumerate(INPUT_GROUPS):
         moved = p.outputs(perturb(p.graph, group, _real(p.graph, group.field), seed=i))
