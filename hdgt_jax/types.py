@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 from collections.abc import Mapping
+from typing import Any
 
 import chex
 import flax.struct
@@ -57,6 +58,8 @@ class SignType(enum.IntEnum):
     LINE_DOUBLE_YELLOW = 10
     LINE_OTHER = 11  # virtual / unknown painted lines
     DRIVEWAY = 12  # polygon
+    STOP_LINE = 13  # polyline (Lanelet2 ``stop_line`` ways)
+    PEDESTRIAN_MARKING = 14  # polyline: one edge of a painted crossing (Lanelet2 ways)
 
     @property
     def is_polygon(self) -> bool:
@@ -237,6 +240,11 @@ class Scene:
 
     Steps are ``dt`` seconds apart; steps ``0..current_step`` are observed (the history,
     H = current_step + 1 steps) and ``current_step + 1 .. T - 1`` are the future (F steps).
+
+    ``meta`` holds JSON-able facts a loader knows beyond the arrays (kept in the cache
+    manifest, used for submissions and reports). Keys every loader sets:
+    ``num_dropped_agents`` (int, tracks read but not turned into agents) and ``dropped``
+    ({reason: count}). Dataset-specific keys are documented in each loader.
     """
 
     scene_id: str
@@ -245,6 +253,7 @@ class Scene:
     agents: Agents
     lanes: tuple[Lane, ...] = ()
     signs: tuple[Sign, ...] = ()
+    meta: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def num_history(self) -> int:
