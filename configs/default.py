@@ -29,6 +29,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_test_scenes = 128
     config.data.shard_size = 256  # scenes per cache shard
     config.data.num_workers = 0  # processes that build the graphs (0: the main process)
+    # A scene that cannot be read or built is reported and skipped (counted in the cache
+    # manifest); strict makes it an error.
+    config.data.strict = False
     config.data.max_agents = 16
     config.data.max_lanes = 32
     config.data.max_signs = 8

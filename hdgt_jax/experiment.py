@@ -41,6 +41,7 @@ RESUMABLE_FIELDS = (
     "data.cache_dir",
     "data.data_dir",
     "data.num_workers",
+    "data.strict",
     "data.shard_size",
     "data.num_val_scenes",
     "data.num_test_scenes",
@@ -96,7 +97,13 @@ def make_model(model: ml_collections.ConfigDict, num_future: int) -> HDGT:
     return HDGT(**model.to_dict(), num_future=num_future)
 
 
-def scene_source(config: ml_collections.ConfigDict, split: str) -> pipeline.SceneSource:
+def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
+    return config.data.cache_dir or os.path.join(workdir, "cache")
+
+
+def scene_source(
+    config: ml_collections.ConfigDict, split: str, workdir: str = ""
+) -> pipeline.SceneSource:
     data = config.data
     return pipeline.load_scenes(
         data.dataset,
@@ -106,6 +113,7 @@ def scene_source(config: ml_collections.ConfigDict, split: str) -> pipeline.Scen
         preset=data.preset,
         seed=config.seed,
         synthetic_overrides=data.synthetic.to_dict(),
+        cache_dir=cache_dir(config, workdir) if workdir or data.cache_dir else "",
     )
 
 
@@ -113,16 +121,16 @@ def load_split(
     config: ml_collections.ConfigDict, workdir: str, split: str, *, progress: bool = True
 ) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
     """The scene source and the preprocessed (cached) graphs of a split."""
-    source = scene_source(config, split)
+    source = scene_source(config, split, workdir)
     cfg = graph_config(config.data, source.num_history, source.num_future)
-    cache_dir = config.data.cache_dir or os.path.join(workdir, "cache")
     cached = pipeline.preprocess(
         source,
         cfg,
-        cache_dir,
+        cache_dir(config, workdir),
         split=split,
         shard_size=config.data.shard_size,
         num_workers=config.data.num_workers,
+        strict=config.data.get("strict", False),
         progress=progress,
     )
     return source, cached

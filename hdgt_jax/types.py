@@ -450,6 +450,9 @@ class SceneGraph:
       agent_is_ego: bool [A]          the autonomous vehicle, where the dataset names it.
       agent_future: float32 [A, F, 2] future positions in the agent frame (0 where invalid).
       agent_future_mask: bool [A, F]  future label observed.
+      agent_future_state: float32 [A, F, 3] future velocity (vx, vy) and heading relative to
+                                      the reference heading, agent frame (0 where invalid);
+                                      labels of the benchmark metrics only.
       agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the
                                       position at the current step (extrapolated at constant
                                       velocity if unobserved there), last observed heading.
@@ -484,6 +487,7 @@ class SceneGraph:
     agent_is_ego: chex.Array
     agent_future: chex.Array
     agent_future_mask: chex.Array
+    agent_future_state: chex.Array
     agent_ref: chex.Array
     agent_id: chex.Array
     lane_points: chex.Array
@@ -530,6 +534,7 @@ class SceneGraph:
         )
         chex.assert_shape(self.agent_future, (*b, a, f, 2))
         chex.assert_shape(self.agent_future_mask, (*b, a, f))
+        chex.assert_shape(self.agent_future_state, (*b, a, f, 3))
         chex.assert_shape(self.agent_ref, (*b, a, 3))
         chex.assert_shape(self.lane_points, (*b, n_lane, p, 2))
         chex.assert_shape([self.lane_type, self.lane_stop, self.lane_mask], (*b, n_lane))
@@ -542,6 +547,7 @@ class SceneGraph:
             [
                 self.agent_hist,
                 self.agent_future,
+                self.agent_future_state,
                 self.agent_ref,
                 self.lane_points,
                 self.lane_ref,
@@ -649,6 +655,7 @@ NOT_INPUTS: Mapping[str, str] = {
     "agent_is_target": "which rows are scored (and the fixed frame's origin without an ego)",
     "agent_future": "label",
     "agent_future_mask": "label mask",
+    "agent_future_state": "label (benchmark metrics)",
     "agent_id": "bookkeeping: dataset track id",
     "num_truncated": "bookkeeping: padding statistics",
     "scene_index": "bookkeeping: position in the split",

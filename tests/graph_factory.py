@@ -271,6 +271,8 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         agent_is_ego=scene.agent_is_ego.copy(),
         agent_future=f32(future),
         agent_future_mask=scene.agent_future_mask.copy(),
+        # Benchmark-metric labels only (not a model input): velocity from the future positions.
+        agent_future_state=f32(_future_state(future, scene.agent_future_mask)),
         agent_ref=f32(r["agent"]),
         agent_id=i32(np.where(scene.agent_mask, np.arange(a), -1)),
         lane_points=f32(geometry.to_local(scene.lane_points, r["lane"][:, None])),
@@ -287,6 +289,12 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         num_truncated={k: np.int32(0) for k in ("agents", "lanes", "signs", *EDGE_TYPES)},
         scene_index=np.int32(scene_index),
     )
+
+
+def _future_state(future: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    vel = np.diff(future, axis=-2, prepend=future[..., :1, :])
+    heading = np.arctan2(vel[..., 1], vel[..., 0])
+    return np.concatenate([vel, heading[..., None]], axis=-1) * mask[..., None]
 
 
 def random_graph(seed: int, sizes: Sizes = Sizes()) -> SceneGraph:
@@ -308,6 +316,7 @@ _NODE_FIELDS = {
         "agent_is_ego",
         "agent_future",
         "agent_future_mask",
+        "agent_future_state",
         "agent_ref",
         "agent_id",
     ),

@@ -276,3 +276,49 @@ def test_worker_processes_build_the_same_cache(cached, tmp_path):
     )
     assert parallel.scene_ids == split.scene_ids and parallel.truncation == split.truncation
     jax.tree.map(np.testing.assert_array_equal, dict(parallel.arrays), dict(split.arrays))
+
+
+@dataclasses.dataclass(frozen=True)
+class PartlyBadSource(RandomSource):
+    """Scene 1 raises like a loader on a damaged file; every scene carries loader meta."""
+
+    def __getitem__(self, index: int):
+        if index == 1:
+            raise ValueError("record 1 of 'part-0.tfrecord': data CRC mismatch")
+        scene = super().__getitem__(index)
+        return dataclasses.replace(scene, meta={"num_dropped_agents": index, "file": "x"})
+
+    def describe(self) -> dict:
+        return {**super().describe(), "bad": 1}
+
+
+def test_a_bad_scene_is_skipped_and_counted_unless_strict(tmp_path):
+    messages = []
+    split = pipeline.preprocess(
+        PartlyBadSource(4),
+        GRAPH,
+        str(tmp_path),
+        split="train",
+        log=messages.append,
+        progress=False,
+    )
+    assert len(split) == 3
+    assert [f["index"] for f in split.failed] == [1]
+    assert "data CRC mismatch" in split.failed[0]["error"]
+    assert any("skipping scene 1" in m and "part-0.tfrecord" in m for m in messages)
+    assert "1 skipped" in messages[-1]
+    # Positions in the cached split, not the source: scene ids and meta line up without gaps.
+    np.testing.assert_array_equal(split.arrays["scene_index"], [0, 1, 2])
+    assert [m["num_dropped_agents"] for m in split.scene_meta] == [0, 2, 3]
+    expected = [PartlyBadSource(4)[i].scene_id for i in (0, 2, 3)]
+    assert list(split.scene_ids) == expected
+    with pytest.raises(ValueError, match="scene 1 of the split: record 1 of 'part-0.tfrecord'"):
+        pipeline.preprocess(
+            PartlyBadSource(4),
+            GRAPH,
+            str(tmp_path / "strict"),
+            split="train",
+            strict=True,
+            progress=False,
+        )
+    assert not os.listdir(tmp_path / "strict")  # nothing half-written left behind

@@ -145,6 +145,12 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     fut_valid = a.valid[rows, h:]
     future = geometry.to_local(np.nan_to_num(a.xy[rows, h:]), ref[:, None])
     future = np.where(fut_valid[..., None], future, 0.0)
+    # Labels the benchmark metrics need beyond positions (Waymo / INTERACTION miss rates rotate
+    # into the ground-truth heading and scale by its speed): velocity and heading, agent frame.
+    fut_vel = geometry.rotate(np.nan_to_num(a.vel[rows, h:]), -ref[:, 2, None])
+    fut_heading = geometry.wrap_angle(np.nan_to_num(a.heading[rows, h:]) - ref[:, 2, None])
+    future_state = np.concatenate([fut_vel, fut_heading[..., None]], axis=-1)
+    future_state = np.where(fut_valid[..., None], future_state, 0.0)
     return {
         "hist": hist,
         "type": a.types[rows].astype(np.int32),
@@ -152,6 +158,7 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
         "is_ego": (np.zeros(a.num, bool) if a.is_ego is None else np.asarray(a.is_ego))[rows],
         "future": future,
         "future_mask": fut_valid,
+        "future_state": future_state,
         "ref": ref,
         "id": a.ids[rows],
         "speed": speed,
@@ -370,6 +377,7 @@ def _assemble(
         agent_is_ego=_pad(agents["is_ego"], a, bool),
         agent_future=_pad(agents["future"], a, f32),
         agent_future_mask=_pad(agents["future_mask"], a, bool),
+        agent_future_state=_pad(agents["future_state"], a, f32),
         agent_ref=_pad(agents["ref"], a, f32),
         agent_id=_pad(agents["id"], a, np.int32, fill=-1),
         lane_points=_pad(lanes["points"], l_, f32),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import hashlib
+import importlib
 import json
 import math
 import multiprocessing
@@ -36,7 +37,7 @@ from hdgt_jax.types import Batch, EdgeSet, Scene, SceneGraph, collate
 
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
 # read as new ones.
-CACHE_FORMAT_VERSION = 4
+CACHE_FORMAT_VERSION = 5
 MANIFEST = "manifest.json"
 
 
@@ -128,9 +129,38 @@ class SyntheticSource:
         }
 
 
-# Loaders of file-based datasets: name -> factory(data_dir, split, num_scenes) -> SceneSource.
-# ``num_scenes`` <= 0 means every scene of the split.
-DATASETS: dict[str, Callable[[str, str, int], SceneSource]] = {}
+# Loader modules of the file-based datasets. Each has ``open_split(data_dir, split, num_scenes,
+# *, cache_dir)`` -> SceneSource and ``scenes_from_path(path, ...)``; imported on first use, so
+# that a synthetic run never loads lanelet2, pyarrow or protobuf.
+DATASET_MODULES: dict[str, str] = {
+    "interaction": "hdgt_jax.data.interaction",
+    "waymo": "hdgt_jax.data.waymo",
+    "argoverse2": "hdgt_jax.data.argoverse2",
+}
+
+
+def dataset_module(dataset: str) -> Any:
+    """The loader module of a file-based dataset."""
+    if dataset not in DATASET_MODULES:
+        known = ["synthetic", *sorted(DATASET_MODULES)]
+        raise ValueError(f"data.dataset: no loader for dataset {dataset!r}; known: {known}")
+    return importlib.import_module(DATASET_MODULES[dataset])
+
+
+def _open_with(module: str) -> Callable[..., SceneSource]:
+    def open_split(data_dir: str, split: str, num_scenes: int, *, cache_dir: str = ""):
+        return importlib.import_module(module).open_split(
+            data_dir, split, num_scenes, cache_dir=cache_dir
+        )
+
+    return open_split
+
+
+# name -> factory(data_dir, split, num_scenes, *, cache_dir) -> SceneSource; ``num_scenes`` <= 0
+# means every scene of the split, ``cache_dir`` is where a loader may keep its file indexes.
+DATASETS: dict[str, Callable[..., SceneSource]] = {
+    name: _open_with(module) for name, module in DATASET_MODULES.items()
+}
 
 
 def load_scenes(
@@ -142,6 +172,7 @@ def load_scenes(
     preset: str = "",
     seed: int = 0,
     synthetic_overrides: Mapping[str, Any] | None = None,
+    cache_dir: str = "",
 ) -> SceneSource:
     """Returns the scene source of ``split`` of ``dataset``.
 
@@ -154,6 +185,7 @@ def load_scenes(
       preset: synthetic generator preset ("interaction" or "waymo").
       seed: synthetic generator seed.
       synthetic_overrides: ``SyntheticConfig`` fields replacing the preset's values.
+      cache_dir: where file-based loaders keep their indexes (next to the graph cache).
     """
     if dataset == "synthetic":
         return SyntheticSource(
@@ -167,7 +199,7 @@ def load_scenes(
     if dataset not in DATASETS:
         known = ["synthetic", *sorted(DATASETS)]
         raise ValueError(f"data.dataset: no loader for dataset {dataset!r}; known: {known}")
-    return DATASETS[dataset](data_dir, split, num_scenes)
+    return DATASETS[dataset](data_dir, split, num_scenes, cache_dir=cache_dir)
 
 
 def check_data_dir(data_dir: str, dataset: str) -> None:
@@ -239,12 +271,17 @@ class CachedSplit:
       scene_ids: the N dataset scene ids, in split order.
       truncation: total of ``SceneGraph.num_truncated`` per kind over the split.
       directory: where the shards live.
+      scene_meta: the loader's ``Scene.meta`` of each scene (submissions, reports).
+      failed: scenes of the source that could not be read or built and were skipped:
+        ``{"index", "error"}`` each.
     """
 
     arrays: Mapping[str, np.ndarray]
     scene_ids: tuple[str, ...]
     truncation: Mapping[str, int]
     directory: str
+    scene_meta: tuple[Mapping[str, Any], ...] = ()
+    failed: tuple[Mapping[str, Any], ...] = ()
 
     def __len__(self) -> int:
         return len(self.scene_ids)
@@ -288,6 +325,7 @@ def preprocess(
     split: str,
     shard_size: int = 256,
     num_workers: int = 0,
+    strict: bool = False,
     log: Callable[[str], None] = print,
     progress: bool = True,
 ) -> CachedSplit:
@@ -300,8 +338,12 @@ def preprocess(
     With ``num_workers`` > 0 the graphs are built in that many spawned processes (the source
     must then be picklable).
 
+    A scene whose loading or graph building raises ``ValueError`` (a bad file, an invalid
+    scene) is reported, counted in the manifest and skipped, so one bad record does not end
+    a long preprocessing run; ``strict`` makes it an error instead.
+
     Returns:
-      The split in memory; its truncation totals are printed with ``log``.
+      The split in memory; its truncation totals and skipped scenes are printed with ``log``.
     """
     key = cache_key(source, graph_cfg)
     directory = os.path.join(cache_dir, f"{split}-{key}")
@@ -312,8 +354,10 @@ def preprocess(
             directory,
             shard_size=shard_size,
             num_workers=num_workers,
+            strict=strict,
             progress=progress,
             desc=f"preprocess {split}",
+            log=log,
         )
         action = "built"
     else:
@@ -321,7 +365,9 @@ def preprocess(
     cached = load_cache(directory)
     cut = {k: v for k, v in cached.truncation.items() if v}
     log(
-        f"{split}: {action} cache {directory} ({len(cached)} scenes); padding truncated "
+        f"{split}: {action} cache {directory} ({len(cached)} scenes"
+        + (f", {len(cached.failed)} skipped" if cached.failed else "")
+        + "); padding truncated "
         + (", ".join(f"{k}={v}" for k, v in sorted(cut.items())) if cut else "nothing")
     )
     return cached
@@ -334,8 +380,10 @@ def _build_cache(
     *,
     shard_size: int,
     num_workers: int,
+    strict: bool,
     progress: bool,
     desc: str,
+    log: Callable[[str], None] = print,
 ) -> None:
     if shard_size < 1:
         raise ValueError(f"data.shard_size must be >= 1, got {shard_size}")
@@ -343,25 +391,51 @@ def _build_cache(
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=os.path.basename(directory) + ".tmp-", dir=parent)
     try:
-        shards, scene_ids, pending = [], [], []
+        shards, scene_ids, metas, failed, pending = [], [], [], [], []
         truncation: dict[str, int] = {}
-        graphs = _scene_graphs(source, graph_cfg, num_workers)
-        bar = tqdm.tqdm(graphs, total=len(source), desc=desc, disable=not progress, unit="scene")
-        for index, (scene_id, graph) in enumerate(bar):
+
+        def flush():
+            name = f"shard_{len(shards):05d}.npz"
+            np.savez(os.path.join(tmp, name), **graph_to_arrays(collate(pending)))
+            shards.append({"file": name, "num_scenes": len(pending)})
+            pending.clear()
+
+        built = _scene_graphs(source, graph_cfg, num_workers)
+        bar = tqdm.tqdm(built, total=len(source), desc=desc, disable=not progress, unit="scene")
+        for index, result in enumerate(bar):
+            if isinstance(result, str):
+                if strict:
+                    raise ValueError(f"scene {index} of the split: {result}")
+                if len(failed) < 10:
+                    log(f"skipping scene {index}: {result}")
+                failed.append({"index": index, "error": result})
+                bar.set_postfix(skipped=len(failed))
+                continue
+            scene_id, graph, meta = result
+            # Positions in the cached split (not the source): skipped scenes leave no gap.
+            pending.append(graph.replace(scene_index=np.int32(len(scene_ids))))
             scene_ids.append(scene_id)
+            metas.append(_jsonable(meta))
             for name, count in graph.num_truncated.items():
                 truncation[name] = truncation.get(name, 0) + int(count)
-            pending.append(graph)
-            if len(pending) == shard_size or index == len(source) - 1:
-                name = f"shard_{len(shards):05d}.npz"
-                np.savez(os.path.join(tmp, name), **graph_to_arrays(collate(pending)))
-                shards.append({"file": name, "num_scenes": len(pending)})
-                pending = []
+            if len(pending) == shard_size:
+                flush()
+        if pending:
+            flush()
+        if failed:
+            log(f"skipped {len(failed)} of {len(source)} scenes (set data.strict to stop instead)")
+        if not scene_ids:
+            raise ValueError(
+                f"no scene of the split could be built ({len(failed)} failed); first error: "
+                + (failed[0]["error"] if failed else "the split is empty")
+            )
         manifest = {
             "format": CACHE_FORMAT_VERSION,
             "num_scenes": len(scene_ids),
             "shards": shards,
             "scene_ids": scene_ids,
+            "scene_meta": metas,
+            "failed": failed,
             "truncation": truncation,
             "source": source.describe(),
             "graph": _jsonable(dataclasses.asdict(graph_cfg)),
@@ -379,10 +453,14 @@ def _build_cache(
             shutil.rmtree(tmp)
 
 
+BuildResult = tuple[str, SceneGraph, Mapping[str, Any]] | str
+
+
 def _scene_graphs(
     source: SceneSource, graph_cfg: GraphConfig, num_workers: int
-) -> Iterator[tuple[str, SceneGraph]]:
-    """(scene id, graph) of every scene, in order; built by ``num_workers`` processes if > 0."""
+) -> Iterator[BuildResult]:
+    """(scene id, graph, meta) of every scene in order, or the error message of a scene that
+    failed; built by ``num_workers`` processes if > 0."""
     if num_workers <= 0:
         for index in range(len(source)):
             yield _build_one(source, graph_cfg, index)
@@ -407,15 +485,19 @@ def _init_worker(source: SceneSource, graph_cfg: GraphConfig) -> None:
     _WORKER.update(source=source, graph_cfg=graph_cfg)
 
 
-def _build_in_worker(index: int) -> tuple[str, SceneGraph]:
+def _build_in_worker(index: int) -> BuildResult:
     return _build_one(_WORKER["source"], _WORKER["graph_cfg"], index)
 
 
-def _build_one(source: SceneSource, graph_cfg: GraphConfig, index: int) -> tuple[str, SceneGraph]:
+def _build_one(source: SceneSource, graph_cfg: GraphConfig, index: int) -> BuildResult:
     from hdgt_jax.data import graph as graph_lib
 
-    scene = source[index]
-    return str(scene.scene_id), graph_lib.build_graph(scene, graph_cfg, scene_index=index)
+    try:
+        scene = source[index]
+        graph = graph_lib.build_graph(scene, graph_cfg, scene_index=index)
+    except ValueError as e:  # loaders and validate() name the file, field and value
+        return str(e)
+    return str(scene.scene_id), graph, dict(scene.meta)
 
 
 def load_cache(directory: str) -> CachedSplit:
@@ -437,6 +519,8 @@ def load_cache(directory: str) -> CachedSplit:
         scene_ids=tuple(manifest["scene_ids"]),
         truncation=manifest["truncation"],
         directory=directory,
+        scene_meta=tuple(manifest["scene_meta"]),
+        failed=tuple(manifest["failed"]),
     )
 
 
