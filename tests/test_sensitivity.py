@@ -84,13 +84,28 @@ CONFIG_FILES = sorted(
     for p in glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "*.py"))
     if not p.endswith("__init__.py")
 )
-MODELS = [f"config:{c}" for c in CONFIG_FILES] + list(SWITCHES)
+
+
+def _config_model(name: str) -> dict:
+    return importlib.import_module(f"configs.{name}").get_config().model.to_dict()
+
+
+def _distinct_config_models() -> list[str]:
+    """One name per distinct model section (config files that share a model share a probe),
+    named after every file that uses it, e.g. ``config:argoverse2+waymo``."""
+    groups: dict[str, list[str]] = {}
+    for name in CONFIG_FILES:
+        groups.setdefault(repr(sorted(_config_model(name).items())), []).append(name)
+    return ["config:" + "+".join(names) for names in groups.values()]
+
+
+MODELS = _distinct_config_models() + list(SWITCHES)
 
 
 def build_model(name: str) -> HDGT:
     if name.startswith("config:"):
-        config = importlib.import_module(f"configs.{name.split(':')[1]}").get_config()
-        return experiment.make_model(config.model, SIZES.future)
+        first = name.split(":")[1].split("+")[0]
+        return HDGT(**_config_model(first), num_future=SIZES.future)
     return HDGT(**{**BASE, **SWITCHES[name]})
 
 

@@ -1,0 +1,33 @@
+"""INTERACTION v1.2 (challenge layout, Lanelet2 maps): 10 observed -> 30 future steps at 10 Hz.
+
+  python train.py --workdir W --config configs/interaction.py --config.data.data_dir=DIR
+
+DIR holds ``maps/<Scenario>.osm``, ``train/<Scenario>_train.csv`` and ``val/<Scenario>_val.csv``
+(``hdgt_jax/data/interaction.py``). ``--config.data.num_train_scenes=N`` limits a quick run to
+the first N cases. Padding: see the coverage table in the README (sized from real scenes).
+"""
+
+import ml_collections
+
+from configs import default
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = default.get_config()
+    config.data.dataset = "interaction"
+    config.data.num_train_scenes = 0  # every case of the split
+    config.data.num_val_scenes = 0
+    config.data.num_test_scenes = 0
+    config.data.max_agents = 48
+    config.data.max_lanes = 96
+    config.data.max_signs = 96
+    config.data.max_in_edges.agent2agent = 12
+    config.data.max_in_edges.lane2agent = 12
+    config.data.max_in_edges.sign2agent = 8
+    config.data.max_in_edges.agent2lane = 6
+    config.data.max_in_edges.agent2sign = 4
+    config.model.num_layers = 3
+    config.train.num_epochs = 30
+    config.train.eval_every = 1000
+    config.train.checkpoint_every = 1000
+    return config
