@@ -32,7 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hdgt_jax import experiment
 from hdgt_jax.model.hdgt import HDGT
 from hdgt_jax.types import (
     AGENT_FEATURES,
