@@ -20,12 +20,14 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_test_scenes = 0
     config.data.max_agents = 64
     config.data.max_lanes = 128
-    config.data.max_signs = 64
+    config.data.max_signs = 128  # long drivable-area outlines cut into many 20 m pieces
     config.data.max_in_edges.agent2agent = 16
-    config.data.max_in_edges.lane2agent = 16
-    config.data.max_in_edges.sign2agent = 8
+    config.data.max_in_edges.lane2agent = 24
+    config.data.max_in_edges.sign2agent = 16
     config.data.max_in_edges.agent2lane = 8
-    config.data.max_in_edges.agent2sign = 4
+    config.data.max_in_edges.agent2sign = 8
+    config.data.max_in_edges.lane_next = 3  # lanes that fork into three
+    config.data.max_in_edges.lane_prev = 3
     # Waymo-scale scenes (110 steps, 60 future): the Waymo model of configs/waymo.py.
     config.model.hidden = 128
     config.model.num_layers = 6
