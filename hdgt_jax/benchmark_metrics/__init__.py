@@ -1,0 +1,39 @@
+"""Benchmark metrics: INTERACTION, Waymo and Argoverse 2, one module per benchmark.
+
+Every module is pure numpy (it runs on host copies of the predictions gathered per eval
+batch) and exposes the same accumulator interface as ``hdgt_jax.metrics``:
+
+* ``accumulate(rows, **thresholds) -> acc`` for one batch, ``merge(a, b)``, ``zeros()``
+  and ``finalize(acc) -> {metric: float | dict}`` (NaN where nothing was counted).
+  Accumulators are nested dicts of sums and counts (which add) and, for mAP, per-bucket
+  sample arrays (which concatenate), so batches and hosts merge in any order.
+* ``SELECTION``: the mode-selection rule of each metric (e.g. Waymo / INTERACTION minADE is
+  the min over modes of ADE, Argoverse 2 minADE is the ADE of the smallest-FDE mode);
+  ``HEADLINE``: the keys to print first.
+
+Rows: one per target agent of one batch, all in one global frame, modes sorted by
+probability (most likely first); N targets, K modes, F future steps at 0.1 s:
+
+* "scene": int [N] scene index (joint metrics group by it; a scene's rows share a batch)
+* "agent_type": int [N] ``hdgt_jax.types.AgentType``
+* "traj": float [N, K, F, 2] m; "prob": float [N, K] (sums to 1)
+* "gt": float [N, F, 2] m; "gt_mask": bool [N, F]; "gt_heading": float [N, F] rad;
+  "gt_vel": float [N, F, 2] m/s
+* "cur_xy": [N, 2] m, "cur_heading": [N] rad, "cur_vel": [N, 2] m/s (the current step);
+  "length", "width": [N] m
+* "is_ego": bool [N] (INTERACTION's interesting agent)
+
+Each module checks the fields it uses (its ``REQUIRED``) and their shapes.
+"""
+
+from __future__ import annotations
+
+from types import ModuleType
+
+from hdgt_jax.benchmark_metrics import argoverse2, interaction, waymo
+
+METRIC_SETS: dict[str, ModuleType] = {
+    "interaction": interaction,
+    "waymo": waymo,
+    "argoverse2": argoverse2,
+}
