@@ -72,14 +72,19 @@ def polygon_reference(points: np.ndarray) -> np.ndarray:
     Ties between (near) equally long edges go to the first in vertex order, so that the
     choice does not depend on float round-off of a rotated copy.
     """
-    nxt = np.roll(points, -1, axis=0)
-    edges = nxt - points
+    # Relative to the first vertex: the shoelace products of map-scale coordinates (1e3-1e6 m)
+    # would cancel catastrophically and move a small polygon's centroid by micrometres to
+    # metres.
+    origin = points[0]
+    local = points - origin
+    nxt = np.roll(local, -1, axis=0)
+    edges = nxt - local
     lengths = np.linalg.norm(edges, axis=-1)
     longest = int(np.argmax(lengths >= lengths.max() - 1e-6))
-    cross = points[:, 0] * nxt[:, 1] - nxt[:, 0] * points[:, 1]
+    cross = local[:, 0] * nxt[:, 1] - nxt[:, 0] * local[:, 1]
     area = cross.sum() / 2
     if abs(area) > 1e-9:
-        centroid = ((points + nxt) * cross[:, None]).sum(0) / (6 * area)
+        centroid = origin + ((local + nxt) * cross[:, None]).sum(0) / (6 * area)
     else:  # degenerate (collinear) polygon
         centroid = points.mean(0)
     e = edges[longest]
