@@ -1,5 +1,5 @@
 r"""Evaluates a trained run: ``python evaluate.py --workdir DIR [--checkpoint latest|best|STEP]
-[--split val] [--config configs/X.py]``.
+[--split val] [--config configs/X.py] [--submission OUT]``.
 
 Without ``--config`` the configuration saved in ``DIR/config.json`` is used. Prints a metrics
 table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (predictions).
@@ -16,6 +16,12 @@ _DISTRIBUTED = flags.DEFINE_bool(
     "distributed", False, "Call jax.distributed.initialize() first (multi-host runs)."
 )
 _SPLIT = flags.DEFINE_enum("split", "val", ["train", "val", "test"], "Split to evaluate.")
+_SUBMISSION = flags.DEFINE_string(
+    "submission",
+    "",
+    "Also write the benchmark's submission here (INTERACTION: a directory of CSVs; "
+    "Argoverse 2: a .parquet file); usually with --split test.",
+)
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Configuration file (default: the run's config.json).", lock_config=True
 )
@@ -29,7 +35,13 @@ def main(argv):
     config = _CONFIG.value
     if config is None:
         config = experiment.load_run_config(_WORKDIR.value)
-    experiment.evaluate(config, _WORKDIR.value, checkpoint=_CHECKPOINT.value, split=_SPLIT.value)
+    experiment.evaluate(
+        config,
+        _WORKDIR.value,
+        checkpoint=_CHECKPOINT.value,
+        split=_SPLIT.value,
+        submission=_SUBMISSION.value,
+    )
 
 
 if __name__ == "__main__":

@@ -24,8 +24,8 @@ import numpy as np
 import tqdm
 from jax.experimental import multihost_utils
 
+from hdgt_jax import evaluation, training, viz
 from hdgt_jax import metrics as metrics_lib
-from hdgt_jax import training, viz
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
 from hdgt_jax.data.graph_config import GraphConfig
@@ -611,14 +611,18 @@ def evaluate(
     *,
     checkpoint: str = "latest",
     split: str = "val",
+    submission: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluates a checkpoint of the run in ``workdir`` on ``split``.
 
-    Prints a metrics table (overall and per agent type) and writes
+    Prints a metrics table (overall and per agent type) and, for a real dataset, its own
+    benchmark metrics (``hdgt_jax.benchmark_metrics``); writes
     ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
-    per-type sub-objects) and ``.npz`` (per target: scene id, agent id, agent type, global
-    trajectories [K, F, 2], probabilities [K]).
+    per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
+    selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
+    global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
+    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet).
 
     Returns:
       The content of the JSON file.
@@ -651,15 +655,22 @@ def evaluate(
 
     eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
     predict = make_predict_fn(model)
+    bench = evaluation.benchmark_module(config.data.dataset)
+    bench_kwargs = evaluation.benchmark_kwargs(bench, config.model.num_modes) if bench else {}
+    bench_acc = bench.zeros() if bench else None
     batch_size = config.train.eval_batch_size
-    accumulated, rows = None, []
+    accumulated, rows, targets = None, [], []
     host_batches = pipeline.eval_batches(cached, batch_size)
     for batch in _device_batches(cached, batch_size, mesh, desc=f"eval {split}", progress=progress):
         acc = eval_step(params, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-        rows.append(
-            _target_rows(next(host_batches), gather(predict(params, batch)), cached.scene_ids)
-        )
+        host, pred = next(host_batches), gather(predict(params, batch))
+        rows.append(_target_rows(host, pred, cached.scene_ids))
+        target = evaluation.target_rows(host, pred)
+        if bench:
+            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs))
+        if submission:
+            targets.append({k: target[k] for k in ("scene", "agent_id", "is_ego", "traj", "prob")})
     result = finalize(accumulated)
     out = {
         **result["overall"],
@@ -667,9 +678,22 @@ def evaluate(
         "split": split,
         "checkpoint": str(checkpoint),
         "step": int(step),
+        "selection": dict(evaluation.GENERIC_SELECTION),
     }
+    if bench:
+        out["benchmark"] = {
+            "dataset": config.data.dataset,
+            "metrics": _floats(bench.finalize(bench_acc)),
+            "selection": dict(bench.SELECTION),
+        }
     if jax.process_index() == 0:
         print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
+        if bench:
+            print(
+                evaluation.format_benchmark(
+                    config.data.dataset, out["benchmark"]["metrics"], bench.HEADLINE
+                )
+            )
         eval_dir = os.path.join(workdir, "eval")
         os.makedirs(eval_dir, exist_ok=True)
         stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
@@ -677,7 +701,22 @@ def evaluate(
             json.dump(_json_safe(out), f, indent=2, allow_nan=False)
         np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
         print(f"wrote {stem}.json and {stem}.npz")
+        if submission:
+            merged = {k: np.concatenate([t[k] for t in targets]) for k in targets[0]}
+            for path in evaluation.write_submission(
+                config.data.dataset, submission, merged, cached.scene_meta
+            ):
+                print(f"wrote submission {path}")
     return out
+
+
+def _floats(tree: Any) -> Any:
+    """Benchmark results as plain python numbers (nested dicts kept)."""
+    if isinstance(tree, Mapping):
+        return {k: _floats(v) for k, v in tree.items()}
+    if isinstance(tree, int | np.integer):
+        return int(tree)
+    return float(tree)
 
 
 def gather(tree: Any) -> Any:
