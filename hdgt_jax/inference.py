@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import flax.linen as nn
@@ -12,8 +13,10 @@ from hdgt_jax.ops import geometry
 from hdgt_jax.types import Batch, Prediction
 
 
+@functools.lru_cache(maxsize=16)
 def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
-    """Builds the jitted ``predict(params, batch) -> Prediction``.
+    """Builds the jitted ``predict(params, batch) -> Prediction`` (memoised on the model, a
+    hashable value, so every caller with an equal model shares one compiled program).
 
     ``params`` is the model's parameter tree (``state.params``). For every agent slot the
     K modes are sorted by probability, most likely first, and mapped from the agent frame

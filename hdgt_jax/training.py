@@ -185,10 +185,15 @@ def make_train_step(
     return jax.jit(train_step, donate_argnums=0)
 
 
+@functools.lru_cache(maxsize=16)
 def make_eval_step(
     model: nn.Module, miss_threshold_m: float = 2.0
 ) -> Callable[[dict, Batch], metrics.Accumulators]:
-    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping)."""
+    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping).
+
+    Memoised on (model, threshold), both hashable values: the periodic evaluation of a run,
+    a later ``evaluate`` of it and every split it scores share one compiled program.
+    """
 
     def eval_step(params, batch: Batch) -> metrics.Accumulators:
         traj, logits = _forward(model.apply, params, batch)
