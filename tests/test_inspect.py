@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from hdgt_jax.data import inspect
 from hdgt_jax.data.graph import build_graph
@@ -39,3 +41,42 @@ def test_plot_with_predictions(tmp_path):
     probs = np.tile([0.6, 0.3, 0.1], (16, 1))
     save_graph_plot(tmp_path / "p.png", g, trajectories=traj, probabilities=probs, title="t")
     assert (tmp_path / "p.png").stat().st_size > 10_000
+
+
+FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
+REAL_PATHS = {
+    "waymo": [str(FIXTURES / "waymo" / "womd_real_scenario_a.tfrecord")],
+    "argoverse2": [str(FIXTURES / "argoverse2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151")],
+    "interaction": [
+        str(FIXTURES / "interaction" / "av2_0a1e6f0a.csv"),
+        "--map",
+        str(FIXTURES / "interaction" / "av2_0a1e6f0a.osm"),
+    ],
+}
+
+
+@pytest.mark.skipif(not FIXTURES.is_dir(), reason=f"the fixture folder {FIXTURES} is missing")
+@pytest.mark.parametrize("dataset", sorted(REAL_PATHS))
+def test_inspect_reads_every_dataset_with_its_config_padding_and_plots(dataset, tmp_path, capsys):
+    plots = tmp_path / "plots"
+    args = ["--dataset", dataset, *REAL_PATHS[dataset], "--config", f"configs/{dataset}.py"]
+    inspect.main([*args, "--coverage", "--plot", str(plots)])
+    out = capsys.readouterr().out.strip().splitlines()
+    row = json.loads(out[0])
+    assert row["num_targets"] >= 1 and row["num_lanes"] > 50
+    assert "num_dropped_agents" in row
+    table = out[1:]
+    assert table[0].split() == ["padding", "coverage", "kept", "real", "share"]
+    shares = {line.split()[0]: line.split() for line in table[1:]}
+    assert set(shares) == {"agents", "lanes", "signs", *EDGE_TYPES}
+    kept, real = int(shares["agents"][1]), int(shares["agents"][2])
+    assert kept == row["num_agents"] and real == kept + row["truncated"]["agents"]
+    (png,) = plots.iterdir()
+    assert png.suffix == ".png" and png.stat().st_size > 10_000
+
+
+def test_inspect_errors_name_the_file(tmp_path):
+    bad = tmp_path / "broken.tfrecord"
+    bad.write_bytes(b"\x05\x00\x00")
+    with pytest.raises(SystemExit, match="broken.tfrecord"):
+        inspect.main(["--dataset", "waymo", str(bad)])
