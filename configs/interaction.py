@@ -19,13 +19,15 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_val_scenes = 0
     config.data.num_test_scenes = 0
     config.data.max_agents = 48
-    config.data.max_lanes = 96
-    config.data.max_signs = 96
+    # Every case carries its scenario's whole map; graph building keeps the pieces nearest
+    # the targets.
+    config.data.max_lanes = 128
+    config.data.max_signs = 128
     config.data.max_in_edges.agent2agent = 12
-    config.data.max_in_edges.lane2agent = 12
-    config.data.max_in_edges.sign2agent = 8
+    config.data.max_in_edges.lane2agent = 16
+    config.data.max_in_edges.sign2agent = 16
     config.data.max_in_edges.agent2lane = 6
-    config.data.max_in_edges.agent2sign = 4
+    config.data.max_in_edges.agent2sign = 6
     config.model.num_layers = 3
     config.train.num_epochs = 30
     config.train.eval_every = 1000
