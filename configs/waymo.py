@@ -28,6 +28,8 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.max_in_edges.sign2agent = 16
     config.data.max_in_edges.agent2lane = 16
     config.data.max_in_edges.agent2sign = 8
+    config.data.max_in_edges.lane_next = 3  # lanes that fork into three
+    config.data.max_in_edges.lane_prev = 3
     config.data.max_in_edges.lane_left = 3
     config.data.max_in_edges.lane_right = 3
     config.model.hidden = 128
