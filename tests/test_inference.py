@@ -62,7 +62,8 @@ def test_prediction_shapes_sorting_and_global_frame():
 
 
 def test_predict_compiles_once_per_padding():
-    fn = make_predict_fn(MODEL)  # a fresh jitted function: nothing cached yet
+    assert make_predict_fn(MODEL) is make_predict_fn(MODEL)  # memoised on the model
+    fn = make_predict_fn.__wrapped__(MODEL)  # a fresh jitted function: nothing cached yet
     compiles = []
     listener = lambda name, *_a, **_k: compiles.append(name)  # noqa: E731
     jax.monitoring.register_event_duration_secs_listener(listener)

@@ -162,8 +162,12 @@ def test_jit_matches_no_jit():
     params = gf.random_params(model, graph, seed=2)
     eager = model.apply(params, graph)
     jitted = jax.jit(model.apply)(params, graph)
+    # Real agents only: a padded row aggregates nothing, and the LayerNorm of its near-zero
+    # features amplifies round-off (its outputs are documented as meaningless; other tests
+    # prove they never reach a real row).
+    real = np.asarray(graph.agent_mask)
     for e, j in zip(eager, jitted, strict=True):
-        np.testing.assert_allclose(np.asarray(j), np.asarray(e), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(j)[real], np.asarray(e)[real], rtol=1e-5, atol=1e-5)
 
 
 @settings(max_examples=4, deadline=None)
