@@ -87,7 +87,18 @@ def create_train_state(
     tx: optax.GradientTransformation,
 ) -> TrainState:
     """Initialises the model on the first scene of ``sample_batch`` (shapes only matter)."""
-    variables = jax.jit(model.init)(rng, first_scene(sample_batch))
+    scene = first_scene(sample_batch)
+    init = jax.jit(model.init)
+    if isinstance(rng, jax.core.Tracer):  # under eval_shape / jit: shapes only, nothing runs
+        variables = init(rng, scene)
+    else:
+        # The initialiser runs once per run, and its hundreds of random draws make it the
+        # most expensive program to compile after the train step: on the CPU, compile it
+        # without backend optimisation (about 2.5x faster to compile; same distribution,
+        # values may differ from an optimised build in the last bits).
+        cpu = jax.default_backend() == "cpu"
+        options = {"xla_backend_optimization_level": 0} if cpu else {}
+        variables = init.lower(rng, scene).compile(compiler_options=options)(rng, scene)
     return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx)
 
 
