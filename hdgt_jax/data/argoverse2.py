@@ -88,6 +88,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from hdgt_jax.data import polylines as pl
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Agents, AgentType, Lane, LaneType, Scene, Sign, SignType
 
@@ -450,18 +451,6 @@ def _points(path: str, kind: str, rid: Any, key: str, raw: Any, min_points: int)
     return pts
 
 
-def _resample_fraction(points: np.ndarray, num: int) -> np.ndarray:
-    """``num`` points equally spaced in (chordal, any-D) arc length along ``points [P, D]``,
-    both ends kept: av2's ``interp_arc`` (repeated points dropped, which av2 divides by)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=-1)
-    keep = np.concatenate([[True], seg > 0])
-    points, cum = points[keep], np.concatenate([[0.0], np.cumsum(seg[seg > 0])])
-    if cum[-1] <= 0:
-        return np.repeat(points[:1], num, axis=0)
-    s = np.linspace(0.0, 1.0, num) * cum[-1]
-    return np.stack([np.interp(s, cum, points[:, d]) for d in range(points.shape[1])], axis=-1)
-
-
 def centerline_num_points(left: np.ndarray, right: np.ndarray) -> int:
     """Points of the centerline of a lane with boundaries ``left, right [P, 3]``: av2's 10,
     or one per ``CENTERLINE_SPACING_M`` of the longer boundary (3-D) when that is more."""
@@ -476,7 +465,7 @@ def lane_centerline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
         single, arc = (left, right) if len(left) == 1 else (right, left)
         return ((arc + single) / 2.0)[:, :2]
     num = centerline_num_points(left, right)
-    return ((_resample_fraction(left, num) + _resample_fraction(right, num)) / 2.0)[:, :2]
+    return ((pl.resample_polyline(left, num) + pl.resample_polyline(right, num)) / 2.0)[:, :2]
 
 
 def _same_line(a: np.ndarray, b: np.ndarray) -> bool:

@@ -16,17 +16,18 @@ def arc_length(points: np.ndarray) -> np.ndarray:
 
 
 def interpolate_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Points ``[M, 2]`` at arc lengths ``s [M]`` along a polyline (clamped to its ends)."""
+    """Points ``[M, D]`` at arc lengths ``s [M]`` along a polyline ``[N, D]`` (clamped to its
+    ends; chordal arc length in all D dimensions)."""
     cum = arc_length(points)
     if cum[-1] <= 0.0:
         return np.repeat(points[:1], len(np.atleast_1d(s)), axis=0)
     keep = np.concatenate([[True], np.diff(cum) > 0])  # drop repeated points
     cum, pts = cum[keep], points[keep]
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], axis=-1)
+    return np.stack([np.interp(s, cum, pts[:, d]) for d in range(pts.shape[1])], axis=-1)
 
 
 def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
-    """``num`` points equally spaced in arc length, first and last point kept."""
+    """``num`` points ``[num, D]`` equally spaced in arc length, first and last point kept."""
     total = arc_length(points)[-1]
     return interpolate_at(points, np.linspace(0.0, total, num))
 

@@ -193,11 +193,6 @@ def _check_layout(scenario: Any, path: str, record: int) -> int:
     return num_steps
 
 
-def _wrap(theta: np.ndarray) -> np.ndarray:
-    wrapped = geometry.wrap_angle(theta)
-    return np.where(wrapped >= np.pi, -np.pi, wrapped)  # float round-off at the upper end
-
-
 def _agents(scenario: Any, num_steps: int, path: str, record: int) -> tuple[Agents, dict]:
     dropped: collections.Counter = collections.Counter()
     rows, kept = [], {}  # kept: track index -> agent row
@@ -268,7 +263,7 @@ def _agents(scenario: Any, num_steps: int, path: str, record: int) -> tuple[Agen
         types=np.array([_AGENT_TYPES[t.object_type] for t, _ in rows], np.int32),
         xy=states[..., 0:2].copy(),
         vel=states[..., 2:4].copy(),
-        heading=np.where(valid, _wrap(states[..., 4]), 0.0),
+        heading=np.where(valid, geometry.wrap_angle(states[..., 4]), 0.0),
         length=states[..., 5].copy(),
         width=states[..., 6].copy(),
         valid=valid,

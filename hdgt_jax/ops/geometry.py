@@ -17,7 +17,9 @@ def _xp(*arrays):
 def wrap_angle(theta):
     """Wraps angles to [-pi, pi)."""
     xp = _xp(theta)
-    return (theta + xp.pi) % (2 * xp.pi) - xp.pi
+    wrapped = (theta + xp.pi) % (2 * xp.pi) - xp.pi
+    # Float round-off of the modulo can land exactly on +pi (e.g. for theta just below -pi).
+    return xp.where(wrapped >= xp.pi, wrapped - 2 * xp.pi, wrapped)
 
 
 def rotate(xy, theta):
