@@ -666,7 +666,7 @@ def evaluate(
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
         host, pred = next(host_batches), gather(predict(params, batch))
         rows.append(_target_rows(host, pred, cached.scene_ids))
-        target = evaluation.target_rows(host, pred)
+        target = evaluation.target_rows(host, pred) if bench or submission else {}
         if bench:
             bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs))
         if submission:

@@ -1,7 +1,7 @@
 """From scenes to device batches: dataset dispatch, the preprocessing cache, batch iterators.
 
 * ``load_scenes`` picks the scene source of a dataset (synthetic today; the file-based loaders
-  register themselves in ``DATASETS``) and checks its data directory.
+  are listed in ``DATASET_MODULES``) and checks its data directory.
 * ``preprocess`` turns every scene of a split into a padded ``SceneGraph`` once and caches the
   result on disk as ``.npz`` shards keyed by a hash of everything that decides the graphs.
 * ``train_batches`` / ``eval_batches`` cut a cached split into fixed-size batches. The order is
@@ -147,22 +147,6 @@ def dataset_module(dataset: str) -> Any:
     return importlib.import_module(DATASET_MODULES[dataset])
 
 
-def _open_with(module: str) -> Callable[..., SceneSource]:
-    def open_split(data_dir: str, split: str, num_scenes: int, *, cache_dir: str = ""):
-        return importlib.import_module(module).open_split(
-            data_dir, split, num_scenes, cache_dir=cache_dir
-        )
-
-    return open_split
-
-
-# name -> factory(data_dir, split, num_scenes, *, cache_dir) -> SceneSource; ``num_scenes`` <= 0
-# means every scene of the split, ``cache_dir`` is where a loader may keep its file indexes.
-DATASETS: dict[str, Callable[..., SceneSource]] = {
-    name: _open_with(module) for name, module in DATASET_MODULES.items()
-}
-
-
 def load_scenes(
     dataset: str,
     split: str,
@@ -177,7 +161,7 @@ def load_scenes(
     """Returns the scene source of ``split`` of ``dataset``.
 
     Args:
-      dataset: "synthetic" or a name registered in ``DATASETS``.
+      dataset: "synthetic" or a name in ``DATASET_MODULES``.
       split: "train", "val" or "test".
       data_dir: root of the dataset files (file-based datasets only); it must exist and hold
         at least one entry.
@@ -196,10 +180,7 @@ def load_scenes(
             overrides=dict(synthetic_overrides or {}),
         )
     check_data_dir(data_dir, dataset)
-    if dataset not in DATASETS:
-        known = ["synthetic", *sorted(DATASETS)]
-        raise ValueError(f"data.dataset: no loader for dataset {dataset!r}; known: {known}")
-    return DATASETS[dataset](data_dir, split, num_scenes, cache_dir=cache_dir)
+    return dataset_module(dataset).open_split(data_dir, split, num_scenes, cache_dir=cache_dir)
 
 
 def check_data_dir(data_dir: str, dataset: str) -> None:
