@@ -8,7 +8,7 @@ table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (prediction
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import experiment
+from hdgt_jax import cli, experiment, run_config
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
@@ -31,18 +31,18 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    experiment.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
-    config = _CONFIG.value
-    if config is None:
-        config = experiment.load_run_config(_WORKDIR.value)
-    experiment.evaluate(
-        config,
-        _WORKDIR.value,
-        checkpoint=_CHECKPOINT.value,
-        split=_SPLIT.value,
-        submission=_SUBMISSION.value,
-    )
-
+    with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
+        run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
+        config = _CONFIG.value
+        if config is None:
+            config = run_config.load_run_config(run_config.check_workdir(_WORKDIR.value))
+        experiment.evaluate(
+            config,
+            _WORKDIR.value,
+            checkpoint=_CHECKPOINT.value,
+            split=_SPLIT.value,
+            submission=_SUBMISSION.value,
+        )
 
 if __name__ == "__main__":
     app.run(main)

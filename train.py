@@ -9,7 +9,7 @@ import os
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import experiment
+from hdgt_jax import cli, experiment, run_config
 
 _DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
 
@@ -26,8 +26,9 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    experiment.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
-    experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
+        run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
+        experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 
 
 if __name__ == "__main__":

@@ -91,6 +91,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.log_every = 32
     config.train.eval_every = 192
     config.train.checkpoint_every = 384
+    # Also checkpoint when this many minutes passed since the last save (0: off): for long
+    # steps on big data. SIGTERM / SIGINT always checkpoint the current step before exiting.
+    config.train.checkpoint_every_minutes = 0.0
     config.train.keep_checkpoints = 3
     config.train.num_eval_plot_scenes = 3
     config.train.prefetch = 2  # batches prepared ahead by the background thread

@@ -29,14 +29,17 @@ GENERIC_SELECTION: Mapping[str, str] = {
 
 
 def target_rows(batch: Batch, pred: Prediction) -> dict[str, np.ndarray]:
-    """One row per real target of a host batch, global frame (``benchmark_metrics`` input).
+    """One row per real target of a host batch, in the dataset's global frame (the scene
+    frame plus ``batch.scene_origin``): the ``benchmark_metrics`` input.
 
     Keys: scene (index in the split), agent_id, agent_type, is_ego, traj [N, K, F, 2],
     prob [N, K] (most likely first), gt [N, F, 2], gt_mask [N, F], gt_heading [N, F],
     gt_vel [N, F, 2], cur_xy [N, 2], cur_heading [N], cur_vel [N, 2], length [N], width [N].
     """
     b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
-    ref = np.asarray(batch.agent_ref[b, a], np.float64)  # [N, 3]
+    origin = np.asarray(batch.scene_origin[b], np.float64)  # [N, 2] scene -> global frame
+    ref = np.asarray(batch.agent_ref[b, a], np.float64)  # [N, 3], scene frame
+    ref[:, :2] += origin
     hist = np.asarray(batch.agent_hist[b, a, -1], np.float64)  # current step, agent frame
     state = np.asarray(batch.agent_future_state[b, a], np.float64)  # [N, F, 3]
     th = ref[:, 2]
@@ -45,7 +48,7 @@ def target_rows(batch: Batch, pred: Prediction) -> dict[str, np.ndarray]:
         "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
         "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
         "is_ego": np.asarray(batch.agent_is_ego[b, a], bool),
-        "traj": np.asarray(pred.trajectories[b, a], np.float64),
+        "traj": np.asarray(pred.trajectories[b, a], np.float64) + origin[:, None, None],
         "prob": np.asarray(pred.probabilities[b, a], np.float64),
         "gt": geometry.to_global(np.asarray(batch.agent_future[b, a], np.float64), ref[:, None]),
         "gt_mask": np.asarray(batch.agent_future_mask[b, a], bool),

@@ -1,18 +1,22 @@
 """Training and evaluation runs: a config and a workdir in, checkpoints, logs and plots out.
 
-This is the one place that reads the config; everything below it takes plain arguments.
-Workdir layout (see the README)::
+With ``run_config`` it is the one place that reads the config; everything below it takes
+plain arguments. Workdir layout (see the README)::
 
-  config.json  metrics.jsonl  tensorboard/  plots/  checkpoints/{periodic,best}/  cache/  eval/
+  config.json  run.lock  metrics.jsonl  tensorboard/  plots/  checkpoints/{periodic,best}/
+  cache/  eval/
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import re
+import signal
+import threading
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -24,258 +28,79 @@ import numpy as np
 import tqdm
 from jax.experimental import multihost_utils
 
-from hdgt_jax import evaluation, training, viz
+from hdgt_jax import evaluation, run_config, training, viz
 from hdgt_jax import metrics as metrics_lib
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
-from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.logging_utils import MetricWriter, plot_curves
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.types import AgentType, Batch
+from hdgt_jax.types import Batch
+from hdgt_jax.workdir_lock import WorkdirLock
 
-# Fields a resumed run may change: they decide neither the state's shapes nor the data a step
-# sees. ``num_steps`` / ``num_epochs`` extend (or shorten) the run and rescale the learning-rate
-# schedule from the resumed step on.
-RESUMABLE_FIELDS = (
-    "data.cache_dir",
-    "data.data_dir",
-    "data.num_workers",
-    "data.strict",
-    "data.shard_size",
-    "data.num_val_scenes",
-    "data.num_test_scenes",
-    "train.num_steps",
-    "train.num_epochs",
-    "train.eval_batch_size",
-    "train.log_every",
-    "train.eval_every",
-    "train.checkpoint_every",
-    "train.keep_checkpoints",
-    "train.num_eval_plot_scenes",
-    "train.prefetch",
-    "train.debug_nan_at_step",
-)
-CONFIG_FILE = "config.json"
 BEST_METRIC = "minFDE"
-
-
-# ----------------------------------------------------------------------------------------
-# Config -> plain arguments
-# ----------------------------------------------------------------------------------------
-
-
-def setup_process(distributed: bool, verbosity_flag_present: bool) -> None:
-    """Shared start of the entry scripts: quiet library logs, optional multi-host start."""
-    if not verbosity_flag_present:
-        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
-        from absl import logging
-
-        logging.set_verbosity(logging.WARNING)
-    if distributed:
-        jax.distributed.initialize()
-
-
-def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: int) -> GraphConfig:
-    """The ``GraphConfig`` of the config's data section (steps come from the dataset)."""
-    buffers = {int(AgentType[name.upper()]): float(v) for name, v in data.radius_buffer_m.items()}
-    return GraphConfig(
-        max_agents=data.max_agents,
-        max_lanes=data.max_lanes,
-        max_signs=data.max_signs,
-        lane_points=data.lane_points,
-        sign_points=data.sign_points,
-        lane_split_m=data.lane_split_m,
-        num_history=num_history,
-        num_future=num_future,
-        max_in_edges={name: int(v) for name, v in data.max_in_edges.items()},
-        radius_buffer_m=buffers,
-    )
-
-
-def make_model(model: ml_collections.ConfigDict, num_future: int) -> HDGT:
-    return HDGT(**model.to_dict(), num_future=num_future)
-
-
-def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
-    return config.data.cache_dir or os.path.join(workdir, "cache")
-
-
-def scene_source(
-    config: ml_collections.ConfigDict, split: str, workdir: str = ""
-) -> pipeline.SceneSource:
-    data = config.data
-    return pipeline.load_scenes(
-        data.dataset,
-        split,
-        data_dir=data.data_dir,
-        num_scenes=data.get(f"num_{split}_scenes", 0),
-        preset=data.preset,
-        seed=config.seed,
-        synthetic_overrides=data.synthetic.to_dict(),
-        cache_dir=cache_dir(config, workdir) if workdir or data.cache_dir else "",
-    )
-
-
-def load_split(
-    config: ml_collections.ConfigDict, workdir: str, split: str, *, progress: bool = True
-) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
-    """The scene source and the preprocessed (cached) graphs of a split."""
-    source = scene_source(config, split, workdir)
-    cfg = graph_config(config.data, source.num_history, source.num_future)
-    cached = pipeline.preprocess(
-        source,
-        cfg,
-        cache_dir(config, workdir),
-        split=split,
-        shard_size=config.data.shard_size,
-        num_workers=config.data.num_workers,
-        strict=config.data.get("strict", False),
-        progress=progress,
-    )
-    return source, cached
-
-
-# ----------------------------------------------------------------------------------------
-# The run's config file
-# ----------------------------------------------------------------------------------------
-
-
-def load_run_config(workdir: str) -> ml_collections.ConfigDict:
-    """The configuration a run saved in ``workdir/config.json``."""
-    path = os.path.join(workdir, CONFIG_FILE)
-    if not os.path.exists(path):
-        raise ValueError(f"{path} does not exist: is {workdir!r} the workdir of a training run?")
-    with open(path) as f:
-        return ml_collections.ConfigDict(json.load(f))
-
-
-def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
-    """Flattened fields whose values differ, as ``"field: old -> new"`` (missing = <unset>)."""
-    old_flat, new_flat = _flatten_config(old), _flatten_config(new)
-    out = []
-    for key in sorted(set(old_flat) | set(new_flat)):
-        a, b = old_flat.get(key, "<unset>"), new_flat.get(key, "<unset>")
-        if a != b:
-            out.append(f"{key}: {a!r} -> {b!r}")
-    return out
-
-
-def _flatten_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            out.update(_flatten_config(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
-    return out
-
-
-def check_resume_config(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Refuses to resume a run whose saved config differs in a field outside
-    ``RESUMABLE_FIELDS``; the error names every such field with both values."""
-    saved = load_run_config(workdir).to_dict()
-    blocking = [
-        d
-        for d in config_differences(saved, config.to_dict())
-        if d.split(":", 1)[0] not in RESUMABLE_FIELDS
-    ]
-    if blocking:
-        raise ValueError(
-            f"cannot resume the run in {workdir!r}: its {CONFIG_FILE} differs from the given "
-            f"config in {len(blocking)} field(s) that fix the model, the data or the "
-            f"optimisation: {'; '.join(blocking)}. Resume with the original values or use a "
-            f"new workdir (fields that may change: {', '.join(RESUMABLE_FIELDS)})"
-        )
-
-
-def _check_eval_config(workdir: str, config: ml_collections.ConfigDict) -> None:
-    """Refuses to evaluate the run's checkpoints with a different model (a clear error instead
-    of orbax's shape mismatch); data and training fields may differ."""
-    if not os.path.exists(os.path.join(workdir, CONFIG_FILE)):
-        return
-    saved = load_run_config(workdir).to_dict()
-    diffs = [d for d in config_differences(saved, config.to_dict()) if d.startswith("model.")]
-    if diffs:
-        raise ValueError(
-            f"the run in {workdir!r} was trained with another model than the given config: "
-            f"{'; '.join(diffs)}. Evaluate without --config to use its {CONFIG_FILE}"
-        )
-
-
-def _write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
-    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
-        json.dump(config.to_dict(), f, indent=2, sort_keys=True)
-
 
 # ----------------------------------------------------------------------------------------
 # Training
 # ----------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class _Schedule:
-    """Step counts of a run, from the config and the training split size."""
-
-    steps_per_epoch: int
-    total_steps: int
-    warmup_steps: int
-
-    @classmethod
-    def of(
-        cls, train: ml_collections.ConfigDict, optim: ml_collections.ConfigDict, num_scenes: int
-    ) -> _Schedule:
-        per_epoch = pipeline.steps_per_epoch(num_scenes, train.batch_size)
-        total = train.num_steps if train.num_steps > 0 else int(train.num_epochs * per_epoch)
-        if total < 1:
-            raise ValueError(
-                f"train.num_steps ({train.num_steps}) / train.num_epochs ({train.num_epochs}) "
-                "give no training step"
-            )
-        return cls(per_epoch, total, int(round(optim.warmup_epochs * per_epoch)))
-
-
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
     """Trains (or resumes) the run in ``workdir``; evaluates on val periodically.
 
     Writes ``config.json``, ``metrics.jsonl``, TensorBoard events, plots and checkpoints
-    (layout in the module docstring). Re-running on the same workdir resumes from the latest
-    checkpoint; a resumed run ends with the same parameters as an uninterrupted one.
+    (layout in the module docstring). Re-running on the same workdir resumes from the newest
+    readable checkpoint; a resumed run ends with the same parameters as an uninterrupted one.
+    The whole config is checked before anything is written; one run at a time holds the
+    workdir (``run.lock``). SIGTERM or SIGINT (a preemption, ``timeout``, Ctrl-C) stops the
+    run after the current step with a checkpoint of that step and returns; a second signal
+    interrupts.
 
     Returns:
-      The final train state.
+      The final train state (after a signal: the state of the stop step).
 
     Raises:
       ValueError: on a config that cannot resume the workdir's run, or invalid settings.
+      WorkdirInUseError: another live process trains in ``workdir``.
       FloatingPointError: when a training loss or gradient turns non-finite; the state is not
         checkpointed and the last good checkpoint stays the latest.
     """
-    workdir = os.path.abspath(workdir)
+    workdir = run_config.check_workdir(workdir)
+    run_config.validate_config(config)
     os.makedirs(workdir, exist_ok=True)
     chief = jax.process_index() == 0
-    ckpts = Checkpoints(
-        os.path.join(workdir, "checkpoints"),
-        keep=config.train.keep_checkpoints,
-        best_metric=BEST_METRIC,
-    )
-    try:
-        return _train(config, workdir, ckpts, chief)
-    finally:
-        ckpts.wait()
-        ckpts.close()
+    lock = WorkdirLock(workdir) if chief else contextlib.nullcontext()
+    # Signals are caught from here on: one that arrives while the data are prepared or the
+    # step compiles stops the run after its first step.
+    with lock, _StopSignals() as stop:
+        ckpts = Checkpoints(
+            os.path.join(workdir, "checkpoints"),
+            keep=config.train.keep_checkpoints,
+            best_metric=BEST_METRIC,
+        )
+        try:
+            return _train(config, workdir, ckpts, chief, stop)
+        finally:
+            ckpts.wait()
+            ckpts.close()
 
 
-def _train(config: ml_collections.ConfigDict, workdir: str, ckpts: Checkpoints, chief: bool) -> Any:
+def _train(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    ckpts: Checkpoints,
+    chief: bool,
+    stop: _StopSignals,
+) -> Any:
     resuming = ckpts.latest_step() is not None
     if resuming:
-        check_resume_config(workdir, config)
+        run_config.check_resume_config(workdir, config)
     mesh = pipeline.make_mesh()
-    _check_train_config(config.train, mesh)
 
-    train_source, train_split = load_split(config, workdir, "train", progress=chief)
-    _, val_split = load_split(config, workdir, "val", progress=chief)
-    sched = _Schedule.of(config.train, config.optim, len(train_split))
-    model = make_model(config.model, train_source.num_future)
+    train_source, train_split = run_config.load_split(config, workdir, "train", progress=chief)
+    _, val_split = run_config.load_split(config, workdir, "val", progress=chief)
+    sched = run_config.schedule(config, len(train_split))
+    model = run_config.make_model(config.model, train_source.num_future)
     tx, _ = training.make_optimizer(
         config.optim.learning_rate,
         config.optim.weight_decay,
@@ -288,7 +113,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, ckpts: Checkpoints, 
     start_step = 0
     if resuming:
         abstract = _abstract_state(model, sample, tx, mesh)
-        state, extra, start_step = ckpts.restore("latest", abstract)
+        state, extra, start_step = ckpts.restore_newest_intact(abstract)
         train_rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"], jnp.uint32))
         print(
             f"resumed from {ckpts.directory} at step {start_step} "
@@ -298,7 +123,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, ckpts: Checkpoints, 
         state = training.create_train_state(init_rng, model, sample, tx)
         state = pipeline.replicate(state, mesh)
     if chief:
-        _write_config(workdir, config)
+        run_config.write_config(workdir, config)
 
     train_step = training.make_train_step(
         agent_drop_rate=config.train.agent_drop_rate,
@@ -330,6 +155,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, ckpts: Checkpoints, 
         predict=predict,
         val_split=val_split,
         baseline=baseline,
+        stop=stop,
     )
     try:
         return loop.run(state, train_step, train_split, start_step)
@@ -349,20 +175,6 @@ def _abstract_state(model: HDGT, sample: Batch, tx: Any, mesh: jax.sharding.Mesh
     )
 
 
-def _check_train_config(train: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
-    for name in ("log_every", "eval_every", "checkpoint_every"):
-        if train[name] < 1:
-            raise ValueError(f"train.{name} must be >= 1, got {train[name]}")
-    devices = mesh.devices.size
-    for name in ("batch_size", "eval_batch_size"):
-        value = train[name]
-        if value < 1 or value % devices:
-            raise ValueError(
-                f"train.{name}={value} must be a positive multiple of the "
-                f"{devices} devices of the data mesh"
-            )
-
-
 @dataclasses.dataclass
 class _Loop:
     """The training loop's collaborators (built once by ``train_and_evaluate``)."""
@@ -373,12 +185,13 @@ class _Loop:
     mesh: jax.sharding.Mesh
     ckpts: Checkpoints
     writer: MetricWriter
-    sched: _Schedule
+    sched: run_config.Schedule
     train_rng: jax.Array
     eval_step: Any
     predict: Any
     val_split: pipeline.CachedSplit
     baseline: dict[str, float]
+    stop: _StopSignals
 
     def run(
         self, state: Any, train_step: Any, train_split: pipeline.CachedSplit, start_step: int
@@ -405,6 +218,9 @@ class _Loop:
         )
         transform = lambda item: (item[0], self._to_device(item[0], item[1]))
         feed = pipeline.Prefetcher(batches, size=train.prefetch, transform=transform)
+        stop = self.stop
+        every_s = 60.0 * train.get("checkpoint_every_minutes", 0.0)
+        last_save = time.monotonic()
         with feed, bar:
             step = start_step
             for batch_step, batch in feed:
@@ -422,6 +238,11 @@ class _Loop:
                 log = step % train.log_every == 0 or step == total
                 evaluate = step % train.eval_every == 0 or step == total
                 save = step % train.checkpoint_every == 0 or step == total
+                stopping = _agree(stop.received is not None)
+                if every_s > 0 and _agree(time.monotonic() - last_save >= every_s):
+                    save = True
+                if stopping:  # no log row: the log reads as that of an uninterrupted run
+                    save = True
                 if not (log or evaluate or save):
                     continue
                 for values, acc in self._check_finite(unchecked):
@@ -449,12 +270,20 @@ class _Loop:
                     self.writer.write(step, _without_empty_groups(row))
                 if save or val is not None:
                     self._save(state, step, val, periodic=save)
+                    last_save = time.monotonic()
                 if evaluate and self.chief:
                     plot_curves(
                         self.writer.rows,
                         os.path.join(self.workdir, "plots", "curves.png"),
                         baseline=_curve_baseline(self.baseline),
                     )
+                if stopping:
+                    self.ckpts.wait()
+                    bar.write(
+                        f"stopped by {stop.received} after step {step}: checkpoint written to "
+                        f"{self.ckpts.directory}; run the same command to resume"
+                    )
+                    break
                 if log or evaluate or save:  # exclude evaluation and saving from scenes/s
                     tic, timed_steps = time.perf_counter(), 0
         return state
@@ -540,6 +369,41 @@ class _Loop:
             self.ckpts.save(step, state, extra)
         if val is not None:
             self.ckpts.save_if_best(step, state, extra, val["overall"])
+
+
+class _StopSignals:
+    """Within the block, the first SIGTERM / SIGINT is recorded in ``received`` (the loop
+    checkpoints and stops at the next step); a second one raises KeyboardInterrupt. Outside
+    the main thread (signals cannot be caught there) it records nothing."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.received: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.received is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name} while stopping")
+        self.received = signal.Signals(signum).name
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _agree(flag: bool) -> bool:
+    """``flag`` as process 0 sees it, on every process (time- and signal-driven decisions
+    must be the same on all hosts of a multi-host run)."""
+    if jax.process_count() == 1:
+        return flag
+    return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
 
 
 def poison_batch(batch: Batch) -> Batch:
@@ -628,7 +492,7 @@ def evaluate(
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
-    _check_eval_config(workdir, config)
+    run_config.check_eval_config(workdir, config)
     ckpts = Checkpoints(
         os.path.join(workdir, "checkpoints"),
         keep=config.train.keep_checkpoints,
@@ -636,10 +500,10 @@ def evaluate(
     )
     manager, step = ckpts.resolve(checkpoint)
     del manager
-    source, cached = load_split(config, workdir, split, progress=progress)
+    source, cached = run_config.load_split(config, workdir, split, progress=progress)
     mesh = pipeline.make_mesh()
-    _check_train_config(config.train, mesh)
-    model = make_model(config.model, source.num_future)
+    run_config.validate_config(config)
+    model = run_config.make_model(config.model, source.num_future)
     # The optimizer only shapes the restore target; its hyper-parameters do not matter here.
     tx, _ = training.make_optimizer(
         config.optim.learning_rate,
@@ -733,7 +597,9 @@ def _target_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[st
         "scene_id": np.asarray([scene_ids[i] for i in batch.scene_index[b]], dtype=str),
         "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
         "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
-        "trajectories": np.asarray(pred.trajectories[b, a], np.float32),
+        # Global frame: float64, since the scene origin may be millions of metres away.
+        "trajectories": np.asarray(pred.trajectories[b, a], np.float64)
+        + np.asarray(batch.scene_origin[b], np.float64)[:, None, None],
         "probabilities": np.asarray(pred.probabilities[b, a], np.float32),
     }
 

@@ -20,7 +20,8 @@ def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
 
     ``params`` is the model's parameter tree (``state.params``). For every agent slot the
     K modes are sorted by probability, most likely first, and mapped from the agent frame
-    to the scene frame with ``agent_ref``; rows with ``target_mask`` False are not
+    to the scene frame with ``agent_ref`` (add ``batch.scene_origin``, on the host in
+    float64, for the dataset's global frame); rows with ``target_mask`` False are not
     prediction targets (padding or context agents) and should be ignored.
     """
 

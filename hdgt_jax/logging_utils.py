@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -67,11 +68,35 @@ class MetricWriter:
 
 
 def read_metrics(path: str) -> list[dict[str, Any]]:
-    """The rows of a ``metrics.jsonl`` file ([] if it does not exist)."""
+    """The rows of a ``metrics.jsonl`` file ([] if it does not exist).
+
+    A torn last line (a crash while it was written) is dropped with a warning; a damaged line
+    before it is a ValueError naming the file and line. Where a step appears twice (a run
+    restarted without a checkpoint in between) its last row wins.
+    """
     if not os.path.exists(path):
         return []
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        lines = [(n, line) for n, line in enumerate(f, start=1) if line.strip()]
+    rows: dict[int, dict[str, Any]] = {}
+    for k, (n, line) in enumerate(lines):
+        try:
+            row = json.loads(line)
+            step = int(row["step"])
+        except (ValueError, KeyError, TypeError) as e:
+            if k == len(lines) - 1:
+                warnings.warn(
+                    f"{path}: dropped its torn last line {n} (a crash mid-write?): {line[:80]!r}",
+                    stacklevel=2,
+                )
+                break
+            raise ValueError(
+                f"{path}: line {n} is not a metrics row ({e}): {line[:80]!r}. Fix or delete "
+                "the line; the checkpoints are not affected"
+            ) from None
+        rows.pop(step, None)
+        rows[step] = row
+    return sorted(rows.values(), key=lambda r: r["step"])
 
 
 # ----------------------------------------------------------------------------------------

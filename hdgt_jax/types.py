@@ -299,6 +299,7 @@ def _validate_scene(scene: Scene) -> None:
                 name,
                 f"shape {got} is inconsistent with {n} agents x {t} steps: expected {shape}",
             )
+    _validate_agent_dtypes(scene)
     if not 0 <= scene.current_step < t:
         _fail(scene, "current_step", f"{scene.current_step} is outside the {t} steps")
     if len(np.unique(a.ids)) != n:
@@ -333,8 +334,56 @@ def _validate_scene(scene: Scene) -> None:
                 f"(agent id {int(a.ids[i])}, step {int(s)})",
             )
 
+    for name in ("length", "width"):
+        negative = a.valid & (getattr(a, name) < 0)
+        if negative.any():
+            i, s = np.argwhere(negative)[0]
+            _fail(
+                scene,
+                f"agents.{name}",
+                f"negative value {float(getattr(a, name)[i, s])} in a valid state (agent id "
+                f"{int(a.ids[i])}, step {int(s)}); use 0 for unknown ({_REPAIR})",
+            )
+
     _validate_lanes(scene)
     _validate_signs(scene)
+
+
+# Where validation errors on degenerate geometry point: the loaders' repair pass.
+_REPAIR = "hdgt_jax.data.repair.repair_scene repairs it and counts the repair"
+# Expected numpy dtype kind per Agents field: a 0/1 integer mask would be read as row
+# numbers by numpy indexing, so masks must be bool.
+_AGENT_DTYPE_KINDS = {
+    "ids": ("iu", "integer"),
+    "types": ("iu", "integer"),
+    "xy": ("f", "float"),
+    "vel": ("f", "float"),
+    "heading": ("f", "float"),
+    "length": ("f", "float"),
+    "width": ("f", "float"),
+    "valid": ("b", "bool"),
+    "is_target": ("b", "bool"),
+}
+
+
+def _check_kind(scene: Scene, field: str, value: Any, kinds: str, name: str) -> None:
+    dtype = np.asarray(value).dtype
+    if dtype.kind not in kinds:
+        hint = " (a 0/1 integer mask would be used as row numbers: pass .astype(bool))"
+        _fail(
+            scene,
+            field,
+            f"expected {'an' if name[0] in 'aeiou' else 'a'} {name} array, got dtype {dtype}"
+            + (hint if name == "bool" else ""),
+        )
+
+
+def _validate_agent_dtypes(scene: Scene) -> None:
+    for name, (kinds, what) in _AGENT_DTYPE_KINDS.items():
+        value = getattr(scene.agents, name)
+        if not isinstance(value, np.ndarray):
+            _fail(scene, f"agents.{name}", f"expected a numpy array, got {type(value).__name__}")
+        _check_kind(scene, f"agents.{name}", value, kinds, what)
 
 
 def _validate_ego(scene: Scene) -> None:
@@ -358,6 +407,7 @@ def _validate_ego(scene: Scene) -> None:
 
 
 def _validate_polyline(scene: Scene, field: str, points: np.ndarray) -> None:
+    _check_kind(scene, field, points, "f", "float")
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 2:
         _fail(scene, field, f"expected [P, 2] points, got shape {points.shape}")
@@ -376,7 +426,20 @@ def _validate_lanes(scene: Scene) -> None:
     lane_types = {int(v) for v in LaneType}
     light_states = {int(v) for v in LightState}
     for lane in scene.lanes:
-        _validate_polyline(scene, f"lanes[{lane.id}].centerline", lane.centerline)
+        field = f"lanes[{lane.id}]"
+        _validate_polyline(scene, f"{field}.centerline", lane.centerline)
+        centerline = np.asarray(lane.centerline, np.float64)
+        if np.all(np.abs(centerline - centerline[:1]) <= 1e-9):
+            _fail(scene, f"{field}.centerline", f"the lane has zero length ({_REPAIR})")
+        if not isinstance(lane.stop_controlled, bool | np.bool_):
+            _fail(
+                scene,
+                f"{field}.stop_controlled",
+                f"expected a bool, got {type(lane.stop_controlled).__name__}",
+            )
+        for rel in ("left", "right", "prev", "next"):
+            if lane.id in getattr(lane, rel):
+                _fail(scene, f"{field}.{rel}", f"the lane names itself ({_REPAIR})")
         if int(lane.lane_type) not in lane_types:
             _fail(scene, f"lanes[{lane.id}].lane_type", f"unknown lane type id {lane.lane_type}")
         for rel in ("left", "right", "prev", "next"):
@@ -385,6 +448,7 @@ def _validate_lanes(scene: Scene) -> None:
                     _fail(scene, f"lanes[{lane.id}].{rel}", f"dangling lane id {other}")
         if lane.light is not None:
             light = np.asarray(lane.light)
+            _check_kind(scene, f"lanes[{lane.id}].light", light, "iu", "integer")
             if light.shape != (scene.num_history,):
                 _fail(
                     scene,
@@ -406,6 +470,13 @@ def _validate_signs(scene: Scene) -> None:
         if int(sign.sign_type) not in sign_types:
             _fail(scene, f"signs[{sign.id}].sign_type", f"unknown sign type id {sign.sign_type}")
         _validate_polyline(scene, f"signs[{sign.id}].points", sign.points)
+        distinct = len(np.unique(np.round(np.asarray(sign.points, np.float64), 9), axis=0))
+        if sign.is_polygon and distinct < 3:
+            _fail(
+                scene,
+                f"signs[{sign.id}].points",
+                f"a polygon needs at least 3 distinct points, got {distinct} ({_REPAIR})",
+            )
 
 
 # ----------------------------------------------------------------------------------------
@@ -478,6 +549,11 @@ class SceneGraph:
                      entry per edge type (in-edges beyond the slot cap, farthest first) and
                      "agents_unobserved" (agents never valid in the history: no node).
       scene_index: int32 []           position of the scene in its split (for scene ids).
+      scene_origin: float64 [2]       where the scene frame's origin lies in the dataset's
+                                      global frame (m): graph building subtracts it first
+                                      (the first target's current position), so that no
+                                      float32 array holds map-projection-sized coordinates.
+                                      Host only: on a device it is float32 and unused.
     """
 
     agent_hist: chex.Array
@@ -503,6 +579,7 @@ class SceneGraph:
     edges: Mapping[str, EdgeSet]
     num_truncated: Mapping[str, chex.Array]
     scene_index: chex.Array
+    scene_origin: chex.Array
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -580,6 +657,7 @@ class SceneGraph:
             jnp.bool_,
         )
         chex.assert_shape(self.scene_index, b)
+        chex.assert_shape(self.scene_origin, (*b, 2))
         sizes = {"agent": a, "lane": n_lane, "sign": n_sign}
         if set(self.edges) != set(EDGE_TYPES):
             raise AssertionError(f"edge types {sorted(self.edges)} != {sorted(EDGE_TYPES)}")
@@ -659,6 +737,7 @@ NOT_INPUTS: Mapping[str, str] = {
     "agent_id": "bookkeeping: dataset track id",
     "num_truncated": "bookkeeping: padding statistics",
     "scene_index": "bookkeeping: position in the split",
+    "scene_origin": "bookkeeping: the scene frame in the global frame (host only)",
 }
 
 

@@ -288,6 +288,7 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         edges=edges,
         num_truncated={k: np.int32(0) for k in ("agents", "lanes", "signs", *EDGE_TYPES)},
         scene_index=np.int32(scene_index),
+        scene_origin=np.zeros(2, np.float64),
     )
 
 

@@ -8,7 +8,7 @@ import orbax.checkpoint as ocp
 import pytest
 from flax.training import train_state
 
-from hdgt_jax.checkpoints import Checkpoints
+from hdgt_jax.checkpoints import Checkpoints, DamagedCheckpointError
 
 
 def abstract_like(tree):
@@ -87,6 +87,50 @@ def test_restoring_into_another_tree_is_a_clear_error(tmp_path):
         params={"w": jnp.zeros((3, 2)), "extra_layer": jnp.zeros(4)},
         tx=optax.adam(1e-3),
     )
-    with pytest.raises(ValueError, match=r"periodic/1 does not fit the train state built"):
+    with pytest.raises(ValueError, match=r"periodic/1 does not fit the train state built") as e:
         ckpts.restore("latest", abstract_like(other))
+    assert not isinstance(e.value, DamagedCheckpointError)
+    assert "another model" in str(e.value) and "params/extra_layer" in str(e.value)
+    ckpts.close()
+
+
+def _damage(step_dir, how: str) -> None:
+    if how == "metadata_deleted":
+        (step_dir / "state" / "_METADATA").unlink()
+    elif how == "metadata_truncated":
+        path = step_dir / "state" / "_METADATA"
+        path.write_bytes(path.read_bytes()[:40])
+    else:  # the array data files
+        for path in (step_dir / "state").rglob("*"):
+            if path.is_file() and path.parent.name == "d":
+                path.write_bytes(path.read_bytes()[:8])
+
+
+@pytest.mark.parametrize("how", ["metadata_deleted", "metadata_truncated", "data_truncated"])
+def test_a_damaged_checkpoint_is_not_called_another_model_and_resume_falls_back(tmp_path, how):
+    ckpts = Checkpoints(str(tmp_path), keep=3)
+    for step in (1, 2):
+        ckpts.save(step, _state(float(step)).replace(step=step), _extra(step))
+    ckpts.wait()
+    _damage(tmp_path / "periodic" / "2", how)
+    with pytest.raises(DamagedCheckpointError, match="periodic/2 cannot be read") as error:
+        ckpts.restore("latest", abstract_like(_state(0.0)))
+    assert "another model" not in str(error.value)
+    assert "Readable checkpoints: step 1" in str(error.value)
+    state, extra, step = ckpts.restore_newest_intact(abstract_like(_state(0.0)))
+    assert step == 1 and extra == _extra(1)
+    np.testing.assert_array_equal(state.params["w"], np.full((3, 2), 1.0))
+    assert ckpts.periodic.all_steps() == [1]
+    (moved,) = (tmp_path / "damaged").iterdir()
+    assert moved.name.startswith("periodic_2_") and (moved / "state").is_dir()
+    ckpts.close()
+
+
+def test_no_readable_checkpoint_is_an_error_naming_each(tmp_path):
+    ckpts = Checkpoints(str(tmp_path), keep=3)
+    ckpts.save(1, _state(1.0).replace(step=1), _extra(1))
+    ckpts.wait()
+    _damage(tmp_path / "periodic" / "1", "metadata_deleted")
+    with pytest.raises(DamagedCheckpointError, match="no periodic checkpoint .* can be read"):
+        ckpts.restore_newest_intact(abstract_like(_state(0.0)))
     ckpts.close()

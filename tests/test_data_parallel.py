@@ -22,13 +22,13 @@ import numpy as np
 from flax.training import train_state
 
 from configs import tiny
-from hdgt_jax import experiment, training
+from hdgt_jax import experiment, run_config, training
 from hdgt_jax.data import pipeline
 
 assert jax.device_count() == 2, jax.devices()
 config = tiny.get_config()
-source, split = experiment.load_split(config, sys.argv[1], "train", progress=False)
-model = experiment.make_model(config.model, source.num_future)
+source, split = run_config.load_split(config, sys.argv[1], "train", progress=False)
+model = run_config.make_model(config.model, source.num_future)
 tx, _ = training.make_optimizer(1e-3, 1e-4, 0, 10)  # no warm-up: lr > 0 at step 0
 batch = split.batch(np.arange(4))
 # Any fixed parameters will do (and skip compiling the initialiser).

@@ -13,8 +13,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from hdgt_jax import experiment
-from hdgt_jax.data import argoverse2, interaction, waymo
+from hdgt_jax import experiment, run_config
+from hdgt_jax.data import argoverse2, interaction, pipeline, waymo
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.inspect import coverage
 from tests.scene_factory import transform_scene
@@ -104,7 +104,7 @@ def test_one_scene_in_three_formats_gives_the_same_lanes_and_lane_graph(same_sce
 
 def _graph_config(name, num_history, num_future):
     config = importlib.import_module(f"configs.{name}").get_config()
-    return experiment.graph_config(config.data, num_history, num_future)
+    return run_config.graph_config(config.data, num_history, num_future)
 
 
 @pytest.mark.parametrize(
@@ -131,6 +131,36 @@ def test_real_scene_graphs_are_invariant_to_a_rigid_transform(dataset, path):
         np.testing.assert_array_equal(g1.edges[name].src, es.src, err_msg=name)
         np.testing.assert_allclose(g1.edges[name].pose, es.pose, atol=1e-5, err_msg=name)
     assert coverage([g0]) == coverage([g1])
+
+
+@pytest.mark.parametrize(
+    "dataset, path",
+    [
+        ("waymo", WAYMO / "womd_real_scenario_a.tfrecord"),
+        ("argoverse2", AV2_DIR),
+        ("interaction", INTERACTION / "av2_0a1e6f0a.csv"),
+    ],
+)
+def test_real_scene_graphs_do_not_change_when_the_scene_is_far_from_the_map_origin(dataset, path):
+    """Map-projection coordinates (UTM: up to 1e7 m) lose nothing: graph building subtracts
+    the scene origin in float64 first, so every float32 graph array stays the same."""
+    module = {"waymo": waymo, "argoverse2": argoverse2, "interaction": interaction}[dataset]
+    kwargs = {"map_path": str(path.with_suffix(".osm"))} if dataset == "interaction" else {}
+    scene = next(module.scenes_from_path(str(path), **kwargs))
+    cfg = _graph_config(dataset, module.NUM_HISTORY, module.NUM_FUTURE)
+    base = pipeline.graph_to_arrays(build_graph(scene, cfg))
+    for shift in (1e3, 1e6, 1e7):
+        far = build_graph(transform_scene(scene, 0.0, (shift, -shift)), cfg)
+        np.testing.assert_allclose(
+            far.scene_origin - base["scene_origin"], [shift, -shift], rtol=0, atol=1e-6
+        )
+        for key, value in pipeline.graph_to_arrays(far).items():
+            if key == "scene_origin":
+                continue
+            if value.dtype.kind == "f":
+                np.testing.assert_allclose(value, base[key], rtol=0, atol=1e-4, err_msg=key)
+            else:
+                np.testing.assert_array_equal(value, base[key], err_msg=f"{key} at {shift} m")
 
 
 # ----------------------------------------------------------------------------------------

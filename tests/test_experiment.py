@@ -1,19 +1,15 @@
-"""End to end on configs/tiny.py: train.py and evaluate.py write every promised file, a resumed
-run ends where an uninterrupted one does, and bad configs, data and losses stop with clear
-errors.
+"""End to end on configs/tiny.py: train.py and evaluate.py write every promised file, and bad
+configs, data and losses stop with clear errors. Resuming (after crashes, signals and damage,
+bit-identical to an uninterrupted run) is tested in ``test_faults.py``.
 
 The runs go through the command-line entry points in subprocesses that share one persistent
-XLA compilation cache, so the model is compiled once for the whole module.
+XLA compilation cache and one tiny run with ``test_faults.py`` (``conftest.py``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -24,21 +20,10 @@ import pytest
 from configs import tiny
 from hdgt_jax import experiment
 from hdgt_jax.data import pipeline
+from tests.conftest import run_script
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 8  # tiny: num_steps 8, log and evaluate every 2, checkpoint every 4
-
-
-def _run(script: str, *args: str, cache: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu"}
-    return subprocess.run(
-        [sys.executable, script, *args],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
 
 
 def _state(workdir: Path, step: int, kind: str = "periodic"):
@@ -54,17 +39,11 @@ def _steps(workdir: Path, kind: str = "periodic") -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory) -> Path:
-    # One directory per session, shared with the data-parallel test.
-    return tmp_path_factory.getbasetemp() / "xla_cache"
-
-
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory, cache):
-    workdir = tmp_path_factory.mktemp("run") / "tiny"
-    train = _run("train.py", f"--workdir={workdir}", "--config=configs/tiny.py", cache=cache)
-    assert train.returncode == 0, train.stderr[-5000:]
-    evaluation = _run("evaluate.py", f"--workdir={workdir}", "--checkpoint=best", cache=cache)
+def trained(tiny_run, subprocess_env):
+    workdir, train = tiny_run
+    evaluation = run_script(
+        "evaluate.py", f"--workdir={workdir}", "--checkpoint=best", env=subprocess_env
+    )
     assert evaluation.returncode == 0, evaluation.stderr[-5000:]
     return workdir, train, evaluation
 
@@ -132,26 +111,6 @@ def test_evaluate_writes_metrics_and_predictions(trained):
     assert (np.diff(pred["probabilities"], axis=-1) <= 0).all()  # most likely first
 
 
-def test_resumed_run_ends_with_the_parameters_of_an_uninterrupted_run(trained, tmp_path, cache):
-    workdir, _, _ = trained
-    resumed = tmp_path / "resumed"
-    shutil.copytree(workdir, resumed)
-    # The run "died" after its step-4 checkpoint: everything saved later is gone.
-    for kind in ("periodic", "best"):
-        for step in _steps(resumed, kind):
-            if step > 4:
-                shutil.rmtree(resumed / "checkpoints" / kind / str(step))
-    again = _run("train.py", f"--workdir={resumed}", "--config=configs/tiny.py", cache=cache)
-    assert again.returncode == 0, again.stderr[-5000:]
-    assert "at step 4 (epoch 1, batch 1)" in again.stdout  # 3 batches of 4 scenes per epoch
-    uninterrupted, restarted = _state(workdir, STEPS), _state(resumed, STEPS)
-    assert jax.tree.structure(uninterrupted) == jax.tree.structure(restarted)
-    for a, b in zip(jax.tree.leaves(uninterrupted), jax.tree.leaves(restarted), strict=True):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
-    rows = [json.loads(line) for line in (resumed / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [0, 2, 4, 6, 8]
-
-
 def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
     workdir, _, _ = trained
     config = tiny.get_config()
@@ -166,7 +125,9 @@ def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
     assert "train.num_steps:" not in message
 
 
-def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(trained, tmp_path, cache):
+def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(
+    trained, tmp_path, subprocess_env
+):
     workdir, _, _ = trained
     run = tmp_path / "nan"
     args = [
@@ -176,9 +137,9 @@ def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(trained, tmp
         "--config.train.debug_nan_at_step=6",
         "--config.train.checkpoint_every=2",
     ]
-    result = _run("train.py", *args, cache=cache)
+    result = run_script("train.py", *args, env=subprocess_env)
     assert result.returncode != 0
-    assert "FloatingPointError: non-finite training metrics at step 6" in result.stderr
+    assert "error: non-finite training metrics at step 6" in result.stderr
     assert "the last good checkpoint is step 4" in result.stderr
     assert _steps(run) == [2, 4]
     for leaf in jax.tree.leaves(_state(run, 4)):

@@ -43,7 +43,15 @@ seeds = st.integers(0, 2**31 - 1)
 
 
 def _graph64(scene, cfg=SMALL):
-    return build_graph(scene, cfg, float_dtype=np.float64)
+    """The float64 graph with its reference poses in the scene's own (global) frame, which
+    the tests compare with: graph building makes them relative to ``scene_origin``."""
+    g = build_graph(scene, cfg, float_dtype=np.float64)
+    refs = {}
+    for node in ("agent", "lane", "sign"):
+        ref = np.array(getattr(g, f"{node}_ref"))
+        ref[..., :2] += g.scene_origin
+        refs[f"{node}_ref"] = ref
+    return g.replace(**refs)
 
 
 def test_shapes_and_dtypes_of_graph_and_batch():

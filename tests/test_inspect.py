@@ -75,8 +75,15 @@ def test_inspect_reads_every_dataset_with_its_config_padding_and_plots(dataset, 
     assert png.suffix == ".png" and png.stat().st_size > 10_000
 
 
-def test_inspect_errors_name_the_file(tmp_path):
+def test_inspect_errors_name_the_file_in_one_line(tmp_path, capsys):
     bad = tmp_path / "broken.tfrecord"
     bad.write_bytes(b"\x05\x00\x00")
-    with pytest.raises(SystemExit, match="broken.tfrecord"):
+    with pytest.raises(SystemExit) as exit_info:
         inspect.main(["--dataset", "waymo", str(bad)])
+    assert exit_info.value.code == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: ") and "broken.tfrecord" in line
+    with pytest.raises(ValueError, match="broken.tfrecord"):  # the traceback, on request
+        inspect.main(["--dataset", "waymo", str(bad), "--verbosity", "1"])
+    with pytest.raises(SystemExit, match="--num-scenes must be >= 1, got 0"):
+        inspect.main(["--dataset", "synthetic", "--num-scenes", "0"])

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from configs import waymo as waymo_config
-from hdgt_jax import experiment
+from hdgt_jax import run_config
 from hdgt_jax.data.prepare import prepare
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
@@ -32,7 +32,7 @@ def test_prepare_builds_the_cache_training_reads_and_sums_what_was_dropped(tmp_p
     assert summary["dropped_agents"] == 28 + 141 + 29
     assert summary["truncated"]["agents"] == 0 and summary["truncated"]["lane2agent"] > 0
     # Training finds the same cache instead of building another one.
-    _, cached = experiment.load_split(config, str(workdir), "val", progress=False)
+    _, cached = run_config.load_split(config, str(workdir), "val", progress=False)
     assert cached.directory == summary["cache"]
     assert len(os.listdir(workdir / "cache")) == 2  # the split and the Waymo file indexes
 

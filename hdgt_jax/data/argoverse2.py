@@ -89,6 +89,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from hdgt_jax.data import polylines as pl
+from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Agents, AgentType, Lane, LaneType, Scene, Sign, SignType
 
@@ -377,7 +378,7 @@ def read_scenario(parquet_path: str, map_path: str) -> Scene:
         meta=meta,
     )
     try:
-        return scene.validate()
+        return repair_scene(scene).validate()
     except ValueError as e:  # e.g. a NaN position: say which file holds it
         raise ValueError(f"{parquet_path} (map {map_path}): {e}") from None
 

@@ -23,6 +23,8 @@ Steps (HDGT_DESIGN.md sections 1, 2 and 7):
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from hdgt_jax.data import polylines as pl
@@ -52,6 +54,8 @@ def build_graph(
     """
     scene.validate()
     _check_steps(scene, cfg)
+    origin = scene_origin(scene)
+    scene = _shifted(scene, -origin)
     agents = _agent_nodes(scene, cfg)
     lanes = _lane_nodes(scene, cfg)
     signs = _sign_nodes(scene, cfg)
@@ -66,7 +70,38 @@ def build_graph(
     edges = {}
     for name in EDGE_TYPES:
         edges[name], truncated[name] = _edge_set(EdgeType(name), agents, lanes, signs, scene, cfg)
-    return _assemble(agents, lanes, signs, edges, truncated, cfg, scene_index, float_dtype)
+    graph = _assemble(agents, lanes, signs, edges, truncated, cfg, scene_index, float_dtype)
+    return graph.replace(scene_origin=origin)
+
+
+def scene_origin(scene: Scene) -> np.ndarray:
+    """float64 [2]: the scene frame's origin, the first target's position at the current step.
+
+    Every coordinate is made relative to it before any geometry, in float64: map-projection
+    coordinates (UTM: 1e5 to 1e7 m) would otherwise lose centimetres to round-off in the
+    centroid, arc-length and distance sums, and metres once stored as float32.
+    """
+    a = scene.agents
+    first = int(np.flatnonzero(a.is_target)[0])
+    return np.asarray(a.xy[first, scene.current_step], np.float64).copy()
+
+
+def _shifted(scene: Scene, offset: np.ndarray) -> Scene:
+    """The scene translated by ``offset`` [2] (float64)."""
+    return dataclasses.replace(
+        scene,
+        agents=dataclasses.replace(
+            scene.agents, xy=np.asarray(scene.agents.xy, np.float64) + offset
+        ),
+        lanes=tuple(
+            dataclasses.replace(lane, centerline=np.asarray(lane.centerline, np.float64) + offset)
+            for lane in scene.lanes
+        ),
+        signs=tuple(
+            dataclasses.replace(sign, points=np.asarray(sign.points, np.float64) + offset)
+            for sign in scene.signs
+        ),
+    )
 
 
 def _check_steps(scene: Scene, cfg: GraphConfig) -> None:
@@ -393,6 +428,7 @@ def _assemble(
         edges=edge_sets,
         num_truncated={k: np.int32(v) for k, v in truncated.items()},
         scene_index=np.int32(scene_index),
+        scene_origin=np.zeros(2, np.float64),
     )
 
 

@@ -31,6 +31,7 @@ import re
 import sys
 from collections.abc import Iterable, Iterator
 
+from hdgt_jax import cli
 from hdgt_jax.data import pipeline, synthetic
 from hdgt_jax.data.graph import build_graph, graph_summary
 from hdgt_jax.data.graph_config import GraphConfig
@@ -61,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, help="a .png path (first scene) or a directory")
     p.add_argument("--config", default=None, help="a config file whose padding to use")
     p.add_argument("--coverage", action="store_true", help="print the padding coverage table")
+    p.add_argument("--verbosity", type=int, default=0, help="1: tracebacks for errors")
     return p
 
 
@@ -74,6 +76,7 @@ def inspect_scenes(scenes: Iterable[Scene], cfg: GraphConfig, out=None):
             "scene_id": scene.scene_id,
             **graph_summary(graph),
             "num_dropped_agents": int(scene.meta.get("num_dropped_agents", 0)),
+            "repaired": dict(scene.meta.get("repaired", {})),
         }
         out.write(json.dumps(row) + "\n")
         built.append((scene, graph))
@@ -96,6 +99,13 @@ def _file_scenes(args) -> tuple[Iterator[Scene], int, int]:
 
 def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
+    if args.num_scenes is not None and args.num_scenes < 1:
+        raise SystemExit(f"error: --num-scenes must be >= 1, got {args.num_scenes}")
+    with cli.one_line_errors(args.verbosity >= 1):
+        _inspect(args)
+
+
+def _inspect(args: argparse.Namespace) -> None:
     if args.dataset == "synthetic":
         if args.paths:
             raise SystemExit("--dataset synthetic generates its scenes: no PATH")
@@ -116,10 +126,7 @@ def main(argv: list[str] | None = None) -> None:
             num_history=num_history,
             num_future=num_future,
         )
-    try:
-        built = inspect_scenes(itertools.islice(scenes, args.num_scenes), cfg)
-    except ValueError as e:  # loaders name the file, field and value
-        raise SystemExit(f"error: {e}") from None
+    built = inspect_scenes(itertools.islice(scenes, args.num_scenes), cfg)
     if args.coverage:
         print(format_coverage(coverage([g for _, g in built])))
     if args.plot and built:
@@ -129,14 +136,14 @@ def main(argv: list[str] | None = None) -> None:
 def _config_graph(path: str, num_history: int, num_future: int) -> GraphConfig:
     import importlib.util
 
-    from hdgt_jax import experiment
+    from hdgt_jax import run_config
 
     spec = importlib.util.spec_from_file_location("inspected_config", path)
     if spec is None or spec.loader is None:
         raise SystemExit(f"--config {path!r}: not a Python file")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return experiment.graph_config(module.get_config().data, num_history, num_future)
+    return run_config.graph_config(module.get_config().data, num_history, num_future)
 
 
 def coverage(graphs) -> dict[str, dict[str, int]]:

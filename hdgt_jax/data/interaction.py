@@ -75,6 +75,7 @@ from hdgt_jax.data.interaction_csv import (
     read_header,
     stat_key,
 )
+from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.ops.geometry import wrap_angle
 from hdgt_jax.types import Agents, AgentType, Scene
 
@@ -326,7 +327,7 @@ def build_scene(entry: Entry) -> Scene:
         signs=signs,
         meta=meta,
     )
-    return scene.validate()
+    return repair_scene(scene).validate()
 
 
 # ----------------------------------------------------------------------------------------

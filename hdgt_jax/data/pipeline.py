@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import hashlib
 import importlib
 import json
@@ -37,7 +38,7 @@ from hdgt_jax.types import Batch, EdgeSet, Scene, SceneGraph, collate
 
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
 # read as new ones.
-CACHE_FORMAT_VERSION = 5
+CACHE_FORMAT_VERSION = 6
 MANIFEST = "manifest.json"
 
 
@@ -313,7 +314,9 @@ def preprocess(
     """Builds (once) and loads the padded graphs of a split.
 
     The graphs go to ``cache_dir/<split>-<cache_key>/shard_XXXXX.npz`` plus a manifest; a later
-    call with the same source and graph config loads them instead of rebuilding. Shards are
+    call with the same source and graph config loads them instead of rebuilding. A damaged
+    cache (a torn manifest, a truncated or altered shard: see ``load_cache``) is reported and
+    rebuilt. Shards are
     written to a temporary directory and renamed into place at the end, so an interrupted
     run never leaves a half-written cache behind (and concurrent writers do not clash).
     With ``num_workers`` > 0 the graphs are built in that many spawned processes (the source
@@ -328,22 +331,30 @@ def preprocess(
     """
     key = cache_key(source, graph_cfg)
     directory = os.path.join(cache_dir, f"{split}-{key}")
-    if not os.path.exists(os.path.join(directory, MANIFEST)):
-        _build_cache(
-            source,
-            graph_cfg,
-            directory,
-            shard_size=shard_size,
-            num_workers=num_workers,
-            strict=strict,
-            progress=progress,
-            desc=f"preprocess {split}",
-            log=log,
-        )
+    build = functools.partial(
+        _build_cache,
+        source,
+        graph_cfg,
+        directory,
+        shard_size=shard_size,
+        num_workers=num_workers,
+        strict=strict,
+        progress=progress,
+        desc=f"preprocess {split}",
+        log=log,
+    )
+    action = "reused"
+    if not os.path.exists(directory):
+        build()
         action = "built"
-    else:
-        action = "reused"
-    cached = load_cache(directory)
+    try:
+        cached = load_cache(directory)
+    except DamagedCacheError as e:
+        # Derived data: rebuild it from the source (the damaged copy is of no use).
+        log(f"{e}; rebuilding the {split} cache")
+        shutil.rmtree(directory)
+        build()
+        cached, action = load_cache(directory), "rebuilt"
     cut = {k: v for k, v in cached.truncation.items() if v}
     log(
         f"{split}: {action} cache {directory} ({len(cached)} scenes"
@@ -378,7 +389,13 @@ def _build_cache(
         def flush():
             name = f"shard_{len(shards):05d}.npz"
             np.savez(os.path.join(tmp, name), **graph_to_arrays(collate(pending)))
-            shards.append({"file": name, "num_scenes": len(pending)})
+            shards.append(
+                {
+                    "file": name,
+                    "num_scenes": len(pending),
+                    "sha256": _file_sha256(os.path.join(tmp, name)),
+                }
+            )
             pending.clear()
 
         built = _scene_graphs(source, graph_cfg, num_workers)
@@ -481,10 +498,22 @@ def _build_one(source: SceneSource, graph_cfg: GraphConfig, index: int) -> Build
     return str(scene.scene_id), graph, dict(scene.meta)
 
 
+class DamagedCacheError(ValueError):
+    """A cache directory whose manifest or shards cannot be read as written."""
+
+
 def load_cache(directory: str) -> CachedSplit:
-    """Loads the shards of a cache directory written by ``preprocess``."""
-    with open(os.path.join(directory, MANIFEST)) as f:
-        manifest = json.load(f)
+    """Loads the shards of a cache directory written by ``preprocess``.
+
+    Raises DamagedCacheError naming the file when the manifest does not parse or a shard is
+    missing, truncated or altered (each shard's SHA-256 is in the manifest).
+    """
+    path = os.path.join(directory, MANIFEST)
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except (OSError, ValueError) as e:
+        raise DamagedCacheError(f"cache manifest {path} cannot be read: {e}") from None
     if manifest.get("format") != CACHE_FORMAT_VERSION:
         raise ValueError(
             f"{directory}: cache format {manifest.get('format')} != "
@@ -492,7 +521,17 @@ def load_cache(directory: str) -> CachedSplit:
         )
     parts: list[dict[str, np.ndarray]] = []
     for shard in manifest["shards"]:
-        with np.load(os.path.join(directory, shard["file"])) as data:
+        file = os.path.join(directory, shard["file"])
+        try:
+            digest = _file_sha256(file)
+        except OSError as e:
+            raise DamagedCacheError(f"cache shard {file} cannot be read: {e}") from None
+        if digest != shard["sha256"]:
+            raise DamagedCacheError(
+                f"cache shard {file} is damaged (truncated or altered): its SHA-256 differs "
+                "from the one in the manifest"
+            )
+        with np.load(file) as data:
             parts.append({k: data[k] for k in data.files})
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return CachedSplit(
@@ -503,6 +542,14 @@ def load_cache(directory: str) -> CachedSplit:
         scene_meta=tuple(manifest["scene_meta"]),
         failed=tuple(manifest["failed"]),
     )
+
+
+def _file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _jsonable(value: Any) -> Any:

@@ -6,7 +6,8 @@ r"""Preprocesses dataset splits into the graph cache ahead of training.
 The cache goes where training will look for it: ``config.data.cache_dir``, else
 ``WORKDIR/cache``. Without ``--split`` every split of the dataset is prepared (train, val,
 test). Prints, per split, the scenes kept and skipped, the agents and targets in the graphs,
-the tracks the loader dropped, and what the padding truncated per kind.
+the tracks the loader dropped, the degenerate geometry it repaired (``data/repair.py``),
+and what the padding truncated per kind.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import experiment
+from hdgt_jax import cli, run_config
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Configuration file.", lock_config=True)
 _SPLIT = flags.DEFINE_multi_enum(
@@ -33,7 +34,7 @@ def prepare(config, workdir: str, splits: list[str], *, progress: bool = True) -
         raise ValueError("set --workdir or --config.data.cache_dir: where should the cache go?")
     summaries = []
     for split in splits:
-        _, cached = experiment.load_split(config, workdir, split, progress=progress)
+        _, cached = run_config.load_split(config, workdir, split, progress=progress)
         arrays = cached.arrays
         summary = {
             "split": split,
@@ -45,6 +46,7 @@ def prepare(config, workdir: str, splits: list[str], *, progress: bool = True) -
             "dropped_agents": int(
                 sum(int(m.get("num_dropped_agents", 0)) for m in cached.scene_meta)
             ),
+            "repaired": _totals(m.get("repaired", {}) for m in cached.scene_meta),
             "truncated": {k: int(v) for k, v in sorted(cached.truncation.items())},
         }
         print(json.dumps(summary))
@@ -52,11 +54,20 @@ def prepare(config, workdir: str, splits: list[str], *, progress: bool = True) -
     return summaries
 
 
+def _totals(counts) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return dict(sorted(out.items()))
+
+
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    experiment.setup_process(False, flags.FLAGS["verbosity"].present)
-    prepare(_CONFIG.value, _WORKDIR.value, _SPLIT.value or ["train", "val", "test"])
+    with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
+        run_config.setup_process(False, flags.FLAGS["verbosity"].present)
+        prepare(_CONFIG.value, _WORKDIR.value, _SPLIT.value or ["train", "val", "test"])
 
 
 if __name__ == "__main__":

@@ -52,6 +52,7 @@ import numpy as np
 
 from hdgt_jax.data import tfrecord
 from hdgt_jax.data import waymo_proto as wp
+from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Agents, AgentType, Lane, LaneType, LightState, Scene, Sign, SignType
 
@@ -150,7 +151,7 @@ def scene_from_proto(scenario: Any, *, path: str = "<memory>", record: int = 0) 
         meta=meta,
     )
     try:
-        return scene.validate()
+        return repair_scene(scene).validate()
     except ValueError as e:
         raise _error(path, record, "Scenario", f"{e}; the scenario is not usable") from e
 

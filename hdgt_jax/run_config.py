@@ -1,0 +1,299 @@
+"""A run's configuration: the config's sections turned into plain arguments (graph sizes, the
+model, the scene source), the checks a whole config must pass before a run touches its
+workdir, and the run's saved ``config.json`` (resume and evaluation compatibility).
+
+This is the one module that reads config sections on behalf of the library; everything below
+it takes plain arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import ml_collections
+
+from hdgt_jax.data import pipeline
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.types import AgentType
+
+# Fields a resumed run may change: they decide neither the state's shapes nor the data a step
+# sees. ``num_steps`` / ``num_epochs`` extend (or shorten) the run and rescale the learning-rate
+# schedule from the resumed step on.
+RESUMABLE_FIELDS = (
+    "data.cache_dir",
+    "data.data_dir",
+    "data.num_workers",
+    "data.strict",
+    "data.shard_size",
+    "data.num_val_scenes",
+    "data.num_test_scenes",
+    "train.num_steps",
+    "train.num_epochs",
+    "train.eval_batch_size",
+    "train.log_every",
+    "train.eval_every",
+    "train.checkpoint_every",
+    "train.checkpoint_every_minutes",
+    "train.keep_checkpoints",
+    "train.num_eval_plot_scenes",
+    "train.prefetch",
+    "train.debug_nan_at_step",
+)
+CONFIG_FILE = "config.json"
+
+
+# ----------------------------------------------------------------------------------------
+# Config -> plain arguments
+# ----------------------------------------------------------------------------------------
+
+
+def setup_process(distributed: bool, verbosity_flag_present: bool) -> None:
+    """Shared start of the entry scripts: quiet library logs, optional multi-host start."""
+    if not verbosity_flag_present:
+        # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
+        from absl import logging
+
+        logging.set_verbosity(logging.WARNING)
+    if distributed:
+        jax.distributed.initialize()
+
+
+def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: int) -> GraphConfig:
+    """The ``GraphConfig`` of the config's data section (steps come from the dataset)."""
+    buffers = {int(AgentType[name.upper()]): float(v) for name, v in data.radius_buffer_m.items()}
+    return GraphConfig(
+        max_agents=data.max_agents,
+        max_lanes=data.max_lanes,
+        max_signs=data.max_signs,
+        lane_points=data.lane_points,
+        sign_points=data.sign_points,
+        lane_split_m=data.lane_split_m,
+        num_history=num_history,
+        num_future=num_future,
+        max_in_edges={name: int(v) for name, v in data.max_in_edges.items()},
+        radius_buffer_m=buffers,
+    )
+
+
+def make_model(model: ml_collections.ConfigDict, num_future: int) -> HDGT:
+    return HDGT(**model.to_dict(), num_future=num_future)
+
+
+def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
+    return config.data.cache_dir or os.path.join(workdir, "cache")
+
+
+def scene_source(
+    config: ml_collections.ConfigDict, split: str, workdir: str = ""
+) -> pipeline.SceneSource:
+    data = config.data
+    return pipeline.load_scenes(
+        data.dataset,
+        split,
+        data_dir=data.data_dir,
+        num_scenes=data.get(f"num_{split}_scenes", 0),
+        preset=data.preset,
+        seed=config.seed,
+        synthetic_overrides=data.synthetic.to_dict(),
+        cache_dir=cache_dir(config, workdir) if workdir or data.cache_dir else "",
+    )
+
+
+def load_split(
+    config: ml_collections.ConfigDict, workdir: str, split: str, *, progress: bool = True
+) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
+    """The scene source and the preprocessed (cached) graphs of a split."""
+    source = scene_source(config, split, workdir)
+    cfg = graph_config(config.data, source.num_history, source.num_future)
+    cached = pipeline.preprocess(
+        source,
+        cfg,
+        cache_dir(config, workdir),
+        split=split,
+        shard_size=config.data.shard_size,
+        num_workers=config.data.num_workers,
+        strict=config.data.get("strict", False),
+        progress=progress,
+    )
+    return source, cached
+
+
+# ----------------------------------------------------------------------------------------
+# The run's config file
+# ----------------------------------------------------------------------------------------
+
+
+def load_run_config(workdir: str) -> ml_collections.ConfigDict:
+    """The configuration a run saved in ``workdir/config.json``."""
+    path = os.path.join(workdir, CONFIG_FILE)
+    if not os.path.exists(path):
+        raise ValueError(f"{path} does not exist: is {workdir!r} the workdir of a training run?")
+    with open(path) as f:
+        return ml_collections.ConfigDict(json.load(f))
+
+
+def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """Flattened fields whose values differ, as ``"field: old -> new"`` (missing = <unset>)."""
+    old_flat, new_flat = _flatten_config(old), _flatten_config(new)
+    out = []
+    for key in sorted(set(old_flat) | set(new_flat)):
+        a, b = old_flat.get(key, "<unset>"), new_flat.get(key, "<unset>")
+        if a != b:
+            out.append(f"{key}: {a!r} -> {b!r}")
+    return out
+
+
+def _flatten_config(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flatten_config(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def check_resume_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Refuses to resume a run whose saved config differs in a field outside
+    ``RESUMABLE_FIELDS``; the error names every such field with both values."""
+    saved = load_run_config(workdir).to_dict()
+    blocking = [
+        d
+        for d in config_differences(saved, config.to_dict())
+        if d.split(":", 1)[0] not in RESUMABLE_FIELDS
+    ]
+    if blocking:
+        raise ValueError(
+            f"cannot resume the run in {workdir!r}: its {CONFIG_FILE} differs from the given "
+            f"config in {len(blocking)} field(s) that fix the model, the data or the "
+            f"optimisation: {'; '.join(blocking)}. Resume with the original values or use a "
+            f"new workdir (fields that may change: {', '.join(RESUMABLE_FIELDS)})"
+        )
+
+
+def check_eval_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    """Refuses to evaluate the run's checkpoints with a different model (a clear error instead
+    of orbax's shape mismatch); data and training fields may differ."""
+    if not os.path.exists(os.path.join(workdir, CONFIG_FILE)):
+        return
+    saved = load_run_config(workdir).to_dict()
+    diffs = [d for d in config_differences(saved, config.to_dict()) if d.startswith("model.")]
+    if diffs:
+        raise ValueError(
+            f"the run in {workdir!r} was trained with another model than the given config: "
+            f"{'; '.join(diffs)}. Evaluate without --config to use its {CONFIG_FILE}"
+        )
+
+
+def write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
+    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+        json.dump(config.to_dict(), f, indent=2, sort_keys=True)
+
+
+# ----------------------------------------------------------------------------------------
+# Checks of a whole config, before a run writes anything
+# ----------------------------------------------------------------------------------------
+
+
+def check_workdir(workdir: str | None) -> str:
+    """The absolute workdir; ValueError for a missing or empty one (``--workdir=``)."""
+    if not workdir or not str(workdir).strip():
+        raise ValueError("--workdir is empty: give the directory of the run, e.g. --workdir runs/a")
+    return os.path.abspath(workdir)
+
+
+def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | None = None) -> None:
+    """Raises ValueError naming the first config field that cannot work.
+
+    Everything that can be checked without reading the data: the graph sizes, the model, the
+    optimiser, the intervals and batch sizes (against ``num_devices``, default: all devices)
+    and, when the training split's size is known from the config (``data.num_train_scenes``
+    > 0), the schedule. ``schedule`` repeats the last check once the split is read.
+    """
+    data, train = config.data, config.train
+    datasets = ("synthetic", *pipeline.DATASET_MODULES)
+    if data.dataset not in datasets:
+        raise ValueError(
+            f"data.dataset={data.dataset!r} is not a dataset; choose one of {datasets}"
+        )
+    for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes", "num_workers"):
+        if data[name] < 0:
+            raise ValueError(f"data.{name} must be >= 0, got {data[name]}")
+    if data.shard_size < 1:
+        raise ValueError(f"data.shard_size must be >= 1, got {data.shard_size}")
+    unknown = sorted(set(data.radius_buffer_m) - {t.name.lower() for t in AgentType})
+    if unknown:
+        raise ValueError(
+            f"data.radius_buffer_m: unknown agent type(s) {unknown}; the types are "
+            f"{[t.name.lower() for t in AgentType]}"
+        )
+    try:
+        graph_config(data, 1, 1)
+    except ValueError as e:
+        raise ValueError(f"data: {e}") from None
+    try:
+        make_model(config.model, 1)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"model: {e}") from None
+    for name in ("learning_rate", "clip_norm"):
+        if not config.optim[name] > 0:
+            raise ValueError(f"optim.{name} must be > 0, got {config.optim[name]}")
+    if config.optim.weight_decay < 0 or config.optim.warmup_epochs < 0:
+        raise ValueError(
+            "optim.weight_decay and optim.warmup_epochs must be >= 0, got "
+            f"{config.optim.weight_decay} and {config.optim.warmup_epochs}"
+        )
+    for name in ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
+        if train[name] < 1:
+            raise ValueError(f"train.{name} must be >= 1, got {train[name]}")
+    if train.get("checkpoint_every_minutes", 0) < 0:
+        raise ValueError(
+            f"train.checkpoint_every_minutes must be >= 0 (0: off), got "
+            f"{train.checkpoint_every_minutes}"
+        )
+    devices = jax.device_count() if num_devices is None else num_devices
+    for name in ("batch_size", "eval_batch_size"):
+        value = train[name]
+        if value < 1 or value % devices:
+            raise ValueError(
+                f"train.{name}={value} must be a positive multiple of the "
+                f"{devices} devices of the data mesh"
+            )
+    if data.dataset == "synthetic" or data.num_train_scenes > 0:
+        schedule(config, data.num_train_scenes)
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Step counts of a run, from the config and the training split size."""
+
+    steps_per_epoch: int
+    total_steps: int
+    warmup_steps: int
+
+
+def schedule(config: ml_collections.ConfigDict, num_scenes: int) -> Schedule:
+    """The run's step counts for a training split of ``num_scenes`` scenes; ValueError naming
+    the field when they give no step or the warm-up does not fit."""
+    train, optim = config.train, config.optim
+    per_epoch = pipeline.steps_per_epoch(num_scenes, train.batch_size)
+    total = train.num_steps if train.num_steps > 0 else int(train.num_epochs * per_epoch)
+    if total < 1:
+        raise ValueError(
+            f"train.num_steps ({train.num_steps}) / train.num_epochs ({train.num_epochs}) "
+            f"give no training step ({per_epoch} steps per epoch of {num_scenes} scenes)"
+        )
+    warmup = int(round(optim.warmup_epochs * per_epoch))
+    if warmup >= total:
+        raise ValueError(
+            f"optim.warmup_epochs={optim.warmup_epochs} is {warmup} steps "
+            f"({per_epoch} steps per epoch), not fewer than the run's {total} steps: lower "
+            "optim.warmup_epochs or train more steps"
+        )
+    return Schedule(per_epoch, total, warmup)
