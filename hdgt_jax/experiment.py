@@ -34,11 +34,8 @@ from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
 from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.logging_utils import MetricWriter, plot_curves
-from hdgt_jax.model.hdgt import HDGT
 from hdgt_jax.types import Batch
 from hdgt_jax.workdir_lock import WorkdirLock
-
-BEST_METRIC = "minFDE"
 
 # ----------------------------------------------------------------------------------------
 # Training
@@ -76,7 +73,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
         ckpts = Checkpoints(
             os.path.join(workdir, "checkpoints"),
             keep=config.train.keep_checkpoints,
-            best_metric=BEST_METRIC,
+            best_metric=run_config.BEST_METRIC,
         )
         try:
             return _train(config, workdir, ckpts, chief, stop)
@@ -112,7 +109,7 @@ def _train(
     sample = train_split.batch(np.arange(min(len(train_split), config.train.batch_size)))
     start_step = 0
     if resuming:
-        abstract = _abstract_state(model, sample, tx, mesh)
+        abstract = training.abstract_train_state(model, sample, tx, mesh)
         state, extra, start_step = ckpts.restore_newest_intact(abstract)
         train_rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"], jnp.uint32))
         print(
@@ -161,18 +158,6 @@ def _train(
         return loop.run(state, train_step, train_split, start_step)
     finally:
         writer.close()
-
-
-def _abstract_state(model: HDGT, sample: Batch, tx: Any, mesh: jax.sharding.Mesh) -> Any:
-    """Shapes, dtypes and (replicated) shardings of the train state: the restore target.
-    Traced only, never compiled or run."""
-    shapes = jax.eval_shape(
-        lambda: training.create_train_state(jax.random.key(0), model, sample, tx)
-    )
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    return jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), shapes
-    )
 
 
 @dataclasses.dataclass
@@ -496,24 +481,15 @@ def evaluate(
     ckpts = Checkpoints(
         os.path.join(workdir, "checkpoints"),
         keep=config.train.keep_checkpoints,
-        best_metric=BEST_METRIC,
+        best_metric=run_config.BEST_METRIC,
     )
-    manager, step = ckpts.resolve(checkpoint)
-    del manager
+    ckpts.resolve(checkpoint)  # before the data are read
     source, cached = run_config.load_split(config, workdir, split, progress=progress)
     mesh = pipeline.make_mesh()
     run_config.validate_config(config)
     model = run_config.make_model(config.model, source.num_future)
-    # The optimizer only shapes the restore target; its hyper-parameters do not matter here.
-    tx, _ = training.make_optimizer(
-        config.optim.learning_rate,
-        config.optim.weight_decay,
-        1,
-        2,
-        clip_norm=config.optim.clip_norm,
-    )
     sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
-    state, _, step = ckpts.restore(checkpoint, _abstract_state(model, sample, tx, mesh))
+    state, step = run_config.restore_state(ckpts, config, model, sample, mesh, checkpoint)
     ckpts.close()
     params = state.params
 

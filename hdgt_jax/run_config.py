@@ -17,10 +17,12 @@ from typing import Any
 import jax
 import ml_collections
 
+from hdgt_jax import training
+from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.types import AgentType
+from hdgt_jax.types import AgentType, Batch
 
 # Fields a resumed run may change: they decide neither the state's shapes nor the data a step
 # sees. ``num_steps`` / ``num_epochs`` extend (or shorten) the run and rescale the learning-rate
@@ -46,6 +48,7 @@ RESUMABLE_FIELDS = (
     "train.debug_nan_at_step",
 )
 CONFIG_FILE = "config.json"
+BEST_METRIC = "minFDE"  # the validation metric that ranks the "best" checkpoint
 
 
 # ----------------------------------------------------------------------------------------
@@ -297,3 +300,32 @@ def schedule(config: ml_collections.ConfigDict, num_scenes: int) -> Schedule:
             "optim.warmup_epochs or train more steps"
         )
     return Schedule(per_epoch, total, warmup)
+
+
+# ----------------------------------------------------------------------------------------
+# A trained run's state, for evaluation and inference
+# ----------------------------------------------------------------------------------------
+
+
+def restore_state(
+    ckpts: Checkpoints,
+    config: ml_collections.ConfigDict,
+    model: HDGT,
+    sample: Batch,
+    mesh: jax.sharding.Mesh,
+    which: str | int,
+) -> tuple[Any, int]:
+    """(train state, step) of checkpoint ``which`` ("latest", "best" or a step) of a run
+    with this config and model; ``sample`` is any batch of the run's padding."""
+    ckpts.resolve(which)  # a missing checkpoint fails before the model is traced
+    # The optimizer only shapes the restore target; its schedule does not matter here.
+    tx, _ = training.make_optimizer(
+        config.optim.learning_rate,
+        config.optim.weight_decay,
+        1,
+        2,
+        clip_norm=config.optim.clip_norm,
+    )
+    abstract = training.abstract_train_state(model, sample, tx, mesh)
+    state, _, step = ckpts.restore(which, abstract)
+    return state, int(step)

@@ -102,6 +102,21 @@ def create_train_state(
     return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx)
 
 
+def abstract_train_state(
+    model: nn.Module,
+    sample_batch: Batch,
+    tx: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+) -> TrainState:
+    """Shapes, dtypes and (replicated over ``mesh``) shardings of the train state: the target
+    a checkpoint is restored into. Traced only, never compiled or run."""
+    shapes = jax.eval_shape(lambda: create_train_state(jax.random.key(0), model, sample_batch, tx))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated), shapes
+    )
+
+
 def drop_agents(graph: SceneGraph, key: chex.PRNGKey, rate: float) -> SceneGraph:
     """Agent-drop augmentation for one scene: each real non-target agent is dropped with
     probability ``rate``: its node mask and every edge slot from or to it are cleared."""

@@ -1,0 +1,302 @@
+"""The batch inference of a trained run as a self-contained program (``jax.export``).
+
+  python -m hdgt_jax.export --workdir W --out DIR [--batch-size B] [--checkpoint C]
+      [--platforms cpu,cuda]
+
+writes into DIR:
+
+* ``predict.jaxexport``: the serialised StableHLO of ``program(params, inputs) -> outputs``
+  for a fixed batch size B and the run's padding (``jax.export``, one program per listed
+  platform). ``params`` is a flat dict ``{"agent_encoder/...": array}``, ``inputs`` a flat
+  dict of the model inputs of a ``Batch`` (``pipeline.graph_to_arrays`` names, e.g.
+  ``agent_hist``, ``edges/lane2agent/pose``; labels and bookkeeping fields are not inputs),
+  ``outputs`` ``{"trajectories", "probabilities", "target_mask"}`` as in ``Prediction``.
+* ``params.npz``: the checkpoint's parameters, saved beside the program rather than baked in
+  as constants, so the program stays small and another checkpoint of the same run can be
+  swapped in.
+* ``signature.json``: every input, parameter and output (name, shape, dtype), the graph
+  config (padding sizes, in-edge caps), dt, history / future lengths, K, B, the run and the
+  jax version that wrote it.
+
+``load(DIR)`` runs it without the model code: it needs jax and numpy, and ``hdgt_jax.types``
+/ ``hdgt_jax.data`` to turn scenes into inputs, never ``hdgt_jax.model``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hdgt_jax import cli
+from hdgt_jax.data import pipeline
+from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.types import Batch, Prediction, Scene, SceneGraph, collate
+
+FORMAT_VERSION = 1
+PROGRAM_FILE = "predict.jaxexport"
+PARAMS_FILE = "params.npz"
+SIGNATURE_FILE = "signature.json"
+OUTPUTS = ("trajectories", "probabilities", "target_mask")
+# Batch fields the model never reads (``types.NOT_INPUTS``: labels and bookkeeping); the
+# program fills them with zeros, so callers need not give them.
+NOT_FED = (
+    "agent_future",
+    "agent_future_mask",
+    "agent_future_state",
+    "agent_id",
+    "scene_index",
+    "scene_origin",
+)
+
+
+# ----------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------
+
+
+def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = None) -> dict:
+    """Writes the program, parameters and signature of a ``hdgt_jax.Predictor`` (its batch
+    size) into ``out_dir``; returns the signature."""
+    template = pipeline.graph_to_arrays(predictor.example_batch())
+    inputs = {k: v for k, v in template.items() if _is_input(k)}
+    params = flatten_params(jax.device_get(predictor.params))
+    program = _program(predictor.predict_fn, template)
+    platforms = tuple(platforms or (jax.export.default_export_platform(),))
+    exported = jax.export.export(program, platforms=platforms)(_specs(params), _specs(inputs))
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, PROGRAM_FILE), "wb") as f:
+        f.write(exported.serialize())
+    np.savez(os.path.join(out_dir, PARAMS_FILE), **params)
+    outputs = jax.tree.unflatten(exported.out_tree, exported.out_avals)
+    signature = {
+        "format": FORMAT_VERSION,
+        "jax_version": jax.__version__,
+        "platforms": list(exported.platforms),
+        "calling_convention_version": exported.calling_convention_version,
+        "batch_size": predictor.batch_size,
+        "dt": predictor.dt,
+        "num_history": predictor.num_history,
+        "num_future": predictor.num_future,
+        "num_modes": predictor.num_modes,
+        "graph_config": dataclasses.asdict(predictor.graph_config),
+        "inputs": _describe(inputs),
+        "params": _describe(params),
+        "outputs": [
+            {"name": k, "shape": list(outputs[k].shape), "dtype": str(outputs[k].dtype)}
+            for k in OUTPUTS
+        ],
+        "files": {"program": PROGRAM_FILE, "params": PARAMS_FILE},
+        "run": {
+            "workdir": predictor.workdir,
+            "step": predictor.step,
+            "model": predictor.config.model.to_dict(),
+            "dataset": predictor.config.data.dataset,
+        },
+    }
+    with open(os.path.join(out_dir, SIGNATURE_FILE), "w") as f:
+        json.dump(signature, f, indent=1)
+    return signature
+
+
+def _is_input(name: str) -> bool:
+    return name not in NOT_FED and not name.startswith("num_truncated/")
+
+
+def _program(predict_fn: Any, template: Mapping[str, np.ndarray]) -> Any:
+    """``program(params, inputs) -> outputs`` over flat dicts, around ``predict_fn``."""
+
+    def program(params: dict, inputs: dict) -> dict:
+        arrays = {
+            k: inputs[k]
+            if _is_input(k)
+            else jnp.zeros(v.shape, jax.dtypes.canonicalize_dtype(v.dtype))
+            for k, v in template.items()
+        }
+        pred = predict_fn(unflatten_params(params), pipeline.arrays_to_graph(arrays))
+        return {k: getattr(pred, k) for k in OUTPUTS}
+
+    return jax.jit(program)
+
+
+def flatten_params(tree: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    """``{"a": {"b": x}}`` -> ``{"a/b": x}`` (numpy)."""
+    out: dict[str, np.ndarray] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(flatten_params(value, f"{prefix}{key}/"))
+        else:
+            out[f"{prefix}{key}"] = np.asarray(value)
+    return out
+
+
+def unflatten_params(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of ``flatten_params``."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        *parents, leaf = key.split("/")
+        node = out
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return out
+
+
+def _specs(arrays: Mapping[str, np.ndarray]) -> dict[str, jax.ShapeDtypeStruct]:
+    return {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in arrays.items()}
+
+
+def _describe(arrays: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+    return [{"name": k, "shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()]
+
+
+# ----------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------
+
+
+class ExportedPredictor:
+    """An exported program with its parameters, callable on a batch of up to B scenes.
+
+    ``predictor(batch)`` takes a ``Batch`` (``collate`` of ``build_graph`` results with
+    ``graph_config``; ``batch_of(scenes)`` builds one) or a mapping of input arrays named as
+    in ``signature["inputs"]`` (extra names are ignored), with 1..B scenes on the leading
+    axis; fewer than B are padded. Returns a numpy ``Prediction`` for those scenes: the
+    program's trajectories are in each scene's frame (float32); where the batch holds
+    ``scene_origin`` (graphs always do) it is added on the host, which gives the dataset's
+    global frame in float64.
+
+    Attributes:
+      signature: the content of ``signature.json``.
+      graph_config, dt, num_history, num_future, num_modes, batch_size: from the signature.
+    """
+
+    def __init__(self, directory: str):
+        path = os.path.join(directory, SIGNATURE_FILE)
+        if not os.path.exists(path):
+            raise ValueError(
+                f"{path} does not exist: is {directory!r} a directory written by "
+                "python -m hdgt_jax.export?"
+            )
+        with open(path) as f:
+            self.signature = sig = json.load(f)
+        if sig.get("format") != FORMAT_VERSION:
+            raise ValueError(
+                f"{path}: export format {sig.get('format')} != {FORMAT_VERSION}; export again"
+            )
+        platform = jax.export.default_export_platform()
+        if platform not in sig["platforms"]:
+            raise ValueError(
+                f"{directory} was exported for {sig['platforms']}, this machine runs "
+                f"{platform!r}: export again with --platforms {','.join(sig['platforms'])},"
+                f"{platform}"
+            )
+        with open(os.path.join(directory, sig["files"]["program"]), "rb") as f:
+            exported = jax.export.deserialize(bytearray(f.read()))
+        with np.load(os.path.join(directory, sig["files"]["params"])) as data:
+            self._params = jax.device_put({k: data[k] for k in data.files})
+        self._call = jax.jit(exported.call)
+        self._inputs = {d["name"]: d for d in sig["inputs"]}
+        self.batch_size = int(sig["batch_size"])
+        self.dt = float(sig["dt"])
+        self.num_history, self.num_future = int(sig["num_history"]), int(sig["num_future"])
+        self.num_modes = int(sig["num_modes"])
+        cfg = dict(sig["graph_config"])
+        cfg["radius_buffer_m"] = {int(k): v for k, v in cfg["radius_buffer_m"].items()}
+        self.graph_config = GraphConfig(**cfg)
+
+    def batch_of(self, scenes: Sequence[Scene]) -> Batch:
+        """The padded graphs of 1..B scenes as a batch (``graph_config``)."""
+        from hdgt_jax.data.graph import build_graph
+
+        return collate(
+            [build_graph(s, self.graph_config, scene_index=i) for i, s in enumerate(scenes)]
+        )
+
+    def __call__(self, batch: Batch | Mapping[str, np.ndarray]) -> Prediction:
+        arrays = pipeline.graph_to_arrays(batch) if isinstance(batch, SceneGraph) else batch
+        missing = sorted(set(self._inputs) - set(arrays))
+        if missing:
+            raise ValueError(f"exported program: missing inputs {missing}")
+        n = int(np.shape(arrays["agent_mask"])[0])
+        if not 1 <= n <= self.batch_size:
+            raise ValueError(
+                f"exported program: {n} scenes, expected 1..{self.batch_size} (the exported "
+                "batch size; export again with --batch-size to change it)"
+            )
+        inputs = {name: self._input(name, np.asarray(arrays[name]), n) for name in self._inputs}
+        out = {
+            k: np.asarray(v)[:n]
+            for k, v in jax.device_get(self._call(self._params, inputs)).items()
+        }
+        if "scene_origin" in arrays:  # scene frame -> global frame, on the host in float64
+            origin = np.asarray(arrays["scene_origin"], np.float64)[:, None, None, None]
+            out["trajectories"] = out["trajectories"].astype(np.float64) + origin
+        return Prediction(**out)
+
+    def _input(self, name: str, value: np.ndarray, n: int) -> np.ndarray:
+        spec = self._inputs[name]
+        want = (self.batch_size, *spec["shape"][1:])
+        if value.shape[1:] != want[1:] or str(value.dtype) != spec["dtype"]:
+            raise ValueError(
+                f"exported program: input {name!r} is {value.dtype} {list(value.shape)}, "
+                f"expected {spec['dtype']} [n<={want[0]}, {', '.join(map(str, want[1:]))}] "
+                "(build graphs with the exported graph_config)"
+            )
+        if n == self.batch_size:
+            return value
+        # Padding rows copy the first scene without its targets.
+        pad = np.repeat(value[:1], self.batch_size - n, axis=0)
+        if name == "agent_is_target":
+            pad[:] = False
+        return np.concatenate([value, pad])
+
+
+def load(directory: str) -> ExportedPredictor:
+    """The exported program in ``directory`` as a callable (see ``ExportedPredictor``)."""
+    return ExportedPredictor(directory)
+
+
+# ----------------------------------------------------------------------------------------
+# Command line
+# ----------------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = argparse.ArgumentParser(
+        prog="python -m hdgt_jax.export",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--workdir", required=True, help="the training run (train.py --workdir)")
+    p.add_argument("--out", required=True, help="directory to write the program into")
+    p.add_argument("--checkpoint", default="latest", help="'latest', 'best' or a step number")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the run's eval batch")
+    p.add_argument(
+        "--platforms", default="", help="comma-separated, e.g. cpu,cuda (default: this machine)"
+    )
+    p.add_argument("--verbosity", type=int, default=0, help="1: tracebacks for errors")
+    args = p.parse_args(argv)
+    from hdgt_jax.predictor import Predictor
+
+    with cli.one_line_errors(args.verbosity >= 1):
+        predictor = Predictor.from_workdir(
+            args.workdir, args.checkpoint, batch_size=args.batch_size
+        )
+        platforms = [s for s in args.platforms.split(",") if s] or None
+        sig = export(predictor, args.out, platforms=platforms)
+    print(
+        f"wrote {args.out}: {PROGRAM_FILE} (batch {sig['batch_size']}, {sig['platforms']}), "
+        f"{PARAMS_FILE} ({len(sig['params'])} arrays), {SIGNATURE_FILE}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,329 @@
+"""A trained run as a predictor: scenes in, K global-frame trajectories per target out.
+
+``Predictor.from_workdir(W)`` restores what ``train.py`` saved in ``W`` (``config.json``, the
+model, a checkpoint's parameters); ``predict(scenes)`` builds every scene's padded graph with
+the run's graph config, runs the jitted batch inference of ``hdgt_jax.inference`` in batches
+of a fixed size (the last one padded, so one compilation serves any number of scenes) and
+returns one ``ScenePrediction`` per scene, in input order.
+
+Like ``experiment.py`` it reads the run's config (through ``run_config``); it runs on one
+device.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Iterable, Iterator, Mapping
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+import tqdm
+
+from hdgt_jax import run_config
+from hdgt_jax.checkpoints import Checkpoints
+from hdgt_jax.data import graph as graph_lib
+from hdgt_jax.data import pipeline
+from hdgt_jax.inference import make_predict_fn
+from hdgt_jax.types import Agents, AgentType, Batch, Prediction, Scene, SceneGraph, collate
+
+# ``SceneGraph.num_truncated`` kinds that are not padding cuts: agents never observed in the
+# history have no node in any padding.
+_NOT_PADDING = ("agents_unobserved",)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenePrediction:
+    """The predictions for the N target agents of one scene (global frame of the scene).
+
+    Attributes:
+      scene_id: the scene's id.
+      agent_ids: int64 [N]            dataset track ids of the targets, in scene order.
+      agent_types: int32 [N]          ``AgentType`` values.
+      trajectories: float64 [N, K, F, 2]  positions in the dataset's global frame, m (float64:
+                                      map-projection coordinates are millions of metres);
+                                      modes sorted most likely first.
+      probabilities: float32 [N, K]   mode probabilities (sum 1 per target), descending.
+      timestamps: float64 [F]         seconds after the last observed step: (1..F) * dt.
+      truncation: what graph building cut, per kind (``SceneGraph.num_truncated``: "agents",
+        "lanes", "signs", one entry per edge type, "agents_unobserved"); all 0 when the
+        scene fit the run's padding. Scenes without targets are not built: empty.
+    """
+
+    scene_id: str
+    agent_ids: np.ndarray
+    agent_types: np.ndarray
+    trajectories: np.ndarray
+    probabilities: np.ndarray
+    timestamps: np.ndarray
+    truncation: Mapping[str, int]
+
+    @property
+    def num_targets(self) -> int:
+        return int(self.agent_ids.shape[0])
+
+    @property
+    def truncated(self) -> bool:
+        """Whether the padding cut nodes or in-edges of the scene (the far field, targets
+        never); agents never observed in the history do not count."""
+        return any(v for k, v in self.truncation.items() if k not in _NOT_PADDING)
+
+    def type_names(self) -> list[str]:
+        """The targets' agent types as lower-case names ("vehicle", "pedestrian", ...)."""
+        return [AgentType(int(t)).name.lower() for t in self.agent_types]
+
+
+class Predictor:
+    """A model with its parameters and the run's graph config, ready to predict scenes.
+
+    Build it with ``Predictor.from_workdir``; the constructor takes the pieces directly.
+
+    Attributes:
+      config: the run's configuration (``config.json``).
+      graph_config: how scenes become padded graphs (sizes, in-edge caps, steps).
+      dt: step length of the run's data, s.
+      num_history, num_future: H and F; every scene must have exactly these.
+      num_modes: K.
+      batch_size: scenes per call of the jitted function (the last batch is padded).
+      params: the model parameters; step: the checkpoint's training step.
+      predict_fn: the jitted ``predict(params, batch) -> Prediction``
+        (``hdgt_jax.inference.make_predict_fn``).
+    """
+
+    def __init__(
+        self,
+        config: ml_collections.ConfigDict,
+        params: Any,
+        *,
+        batch_size: int | None = None,
+        step: int | None = None,
+        workdir: str = "",
+    ):
+        self.config = config
+        self.dt, self.num_history, self.num_future = run_steps(config)
+        self.graph_config = run_config.graph_config(config.data, self.num_history, self.num_future)
+        self.model = run_config.make_model(config.model, self.num_future)
+        self.num_modes = int(config.model.num_modes)
+        self.batch_size = int(batch_size or config.train.eval_batch_size)
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        self.params = params
+        self.step = step
+        self.workdir = workdir
+        self.predict_fn = make_predict_fn(self.model)
+        self.timestamps = np.arange(1, self.num_future + 1) * self.dt
+
+    @classmethod
+    def from_workdir(
+        cls, workdir: str, checkpoint: str | int = "latest", *, batch_size: int | None = None
+    ) -> Predictor:
+        """Restores the run in ``workdir``: its config, model and the parameters of
+        ``checkpoint`` ("latest", "best" or a step number).
+
+        Raises:
+          ValueError: naming the path when ``workdir`` holds no run or no such checkpoint.
+        """
+        workdir = os.path.abspath(workdir)
+        if not os.path.isdir(workdir):
+            raise ValueError(f"workdir {workdir!r} does not exist: give the --workdir of train.py")
+        config = run_config.load_run_config(workdir)
+        directory = os.path.join(workdir, "checkpoints")
+        if not os.path.isdir(directory):
+            raise ValueError(
+                f"{directory} does not exist: the run in {workdir!r} saved no checkpoint yet"
+            )
+        predictor = cls(config, None, batch_size=batch_size, workdir=workdir)
+        predictor.params, predictor.step = _restore_params(predictor, directory, checkpoint)
+        return predictor
+
+    # ------------------------------------------------------------------------------------
+
+    def build_graph(self, scene: Scene, scene_index: int = 0) -> SceneGraph | None:
+        """The scene's padded graph with the run's graph config; None for a scene without
+        targets. Raises ValueError naming the scene when its steps or dt differ from the
+        run's, or when it is invalid (``Scene.validate``)."""
+        self.check_scene(scene)
+        if not np.asarray(scene.agents.is_target).any():
+            return None
+        return graph_lib.build_graph(scene, self.graph_config, scene_index=scene_index)
+
+    def check_scene(self, scene: Scene) -> None:
+        """Raises ValueError when the scene's history / future lengths or dt are not the run's."""
+        steps = (scene.current_step + 1, scene.agents.num_steps - scene.current_step - 1)
+        if steps != (self.num_history, self.num_future):
+            raise ValueError(
+                f"scene {scene.scene_id!r} has {steps[0]} history and {steps[1]} future steps, "
+                f"but the model was trained on {self.num_history} history and "
+                f"{self.num_future} future steps (run {self.workdir or '<in memory>'}, dataset "
+                f"{self.config.data.dataset!r}); give scenes of that layout (future steps "
+                "that are unknown stay in the arrays with valid=False)"
+            )
+        if not np.isclose(scene.dt, self.dt, rtol=0, atol=1e-6):
+            raise ValueError(
+                f"scene {scene.scene_id!r} has dt={scene.dt} s, but the model was trained at "
+                f"dt={self.dt} s; resample the scene to the run's step length"
+            )
+
+    def predict(self, scenes: Iterable[Scene], *, progress: bool = False) -> list[ScenePrediction]:
+        """One ``ScenePrediction`` per scene, in order (``[]`` for no scenes)."""
+        return [p for p, _ in self.predict_with_graphs(scenes, progress=progress)]
+
+    def predict_iter(
+        self, scenes: Iterable[Scene], *, progress: bool = False
+    ) -> Iterator[ScenePrediction]:
+        """``predict`` as a stream: scenes are read and answered a batch at a time."""
+        for prediction, _ in self.predict_with_graphs(scenes, progress=progress):
+            yield prediction
+
+    def predict_with_graphs(
+        self, scenes: Iterable[Scene], *, progress: bool = False
+    ) -> Iterator[tuple[ScenePrediction, SceneGraph | None]]:
+        """``predict_iter`` that also yields each scene's graph (None without targets), e.g.
+        to draw it. While one batch runs on the device the next one's graphs are built."""
+        bar = tqdm.tqdm(
+            scenes,
+            desc="predict",
+            unit="scene",
+            disable=not progress,
+            total=_length(scenes),
+        )
+        chunk: list[tuple[Scene, SceneGraph | None]] = []
+        pending = None  # the previous chunk and its (asynchronously running) prediction
+        for scene in bar:
+            chunk.append((scene, self.build_graph(scene)))
+            if sum(g is not None for _, g in chunk) == self.batch_size:
+                # Dispatch first: the device runs this batch while the last one is read back.
+                dispatched = chunk, self._dispatch(chunk)
+                if pending is not None:
+                    yield from self._unpack(*pending)
+                pending, chunk = dispatched, []
+        last = (chunk, self._dispatch(chunk)) if chunk else None
+        for item in (pending, last):
+            if item is not None:
+                yield from self._unpack(*item)
+
+    def example_batch(self) -> Batch:
+        """A batch of ``batch_size`` placeholder scenes without targets: the shapes and dtypes
+        of every input of ``predict_fn``."""
+        scene = placeholder_scene(self.dt, self.num_history, self.num_future)
+        graph = graph_lib.build_graph(scene, self.graph_config)
+        return collate([_as_padding(graph)] * self.batch_size)
+
+    # ------------------------------------------------------------------------------------
+
+    def _dispatch(self, chunk: list[tuple[Scene, SceneGraph | None]]) -> Prediction | None:
+        graphs = [g for _, g in chunk if g is not None]
+        if not graphs:
+            return None
+        graphs += [_as_padding(graphs[0])] * (self.batch_size - len(graphs))
+        return self.predict_fn(self.params, collate(graphs))  # runs asynchronously
+
+    def _unpack(
+        self, chunk: list[tuple[Scene, SceneGraph | None]], pred: Prediction | None
+    ) -> Iterator[tuple[ScenePrediction, SceneGraph | None]]:
+        host = jax.device_get(pred)
+        row = 0
+        for scene, graph in chunk:
+            if graph is None:
+                yield self._empty(scene), None
+                continue
+            slots = np.flatnonzero(graph.agent_is_target)
+            targets = np.asarray(scene.agents.is_target)
+            ids = np.asarray(scene.agents.ids, np.int64)[targets]
+            # Targets are never dropped and keep their order: slot i is the i-th target.
+            assert np.array_equal(graph.agent_id[slots], ids.astype(np.int32)), scene.scene_id
+            yield (
+                ScenePrediction(
+                    scene_id=str(scene.scene_id),
+                    agent_ids=ids,
+                    agent_types=np.asarray(scene.agents.types, np.int32)[targets],
+                    # The program predicts in the scene frame; its origin is added here.
+                    trajectories=np.asarray(host.trajectories[row, slots], np.float64)
+                    + np.asarray(graph.scene_origin, np.float64),
+                    probabilities=np.asarray(host.probabilities[row, slots], np.float32),
+                    timestamps=self.timestamps,
+                    truncation={k: int(v) for k, v in graph.num_truncated.items()},
+                ),
+                graph,
+            )
+            row += 1
+
+    def _empty(self, scene: Scene) -> ScenePrediction:
+        k, f = self.num_modes, self.num_future
+        return ScenePrediction(
+            scene_id=str(scene.scene_id),
+            agent_ids=np.zeros(0, np.int64),
+            agent_types=np.zeros(0, np.int32),
+            trajectories=np.zeros((0, k, f, 2), np.float64),
+            probabilities=np.zeros((0, k), np.float32),
+            timestamps=self.timestamps,
+            truncation={},
+        )
+
+
+def run_steps(config: ml_collections.ConfigDict) -> tuple[float, int, int]:
+    """(dt, num_history, num_future) of a run's data source, without reading any data."""
+    data = config.data
+    if data.dataset == "synthetic":
+        source = pipeline.SyntheticSource(
+            split="test",
+            num_scenes=1,
+            seed=config.seed,
+            preset=data.preset,
+            overrides=data.synthetic.to_dict(),
+        )
+        return source.dt, source.num_history, source.num_future
+    module = pipeline.dataset_module(data.dataset)
+    return float(module.DT), int(module.NUM_HISTORY), int(module.NUM_FUTURE)
+
+
+def placeholder_scene(dt: float, num_history: int, num_future: int) -> Scene:
+    """One standing vehicle on an empty map: a valid scene of the given layout (to trace the
+    model's shapes)."""
+    t = num_history + num_future
+    agents = Agents(
+        ids=np.zeros(1, np.int64),
+        types=np.full(1, int(AgentType.VEHICLE), np.int32),
+        xy=np.zeros((1, t, 2)),
+        vel=np.zeros((1, t, 2)),
+        heading=np.zeros((1, t)),
+        length=np.full((1, t), 4.5),
+        width=np.full((1, t), 2.0),
+        valid=np.ones((1, t), bool),
+        is_target=np.ones(1, bool),
+    )
+    return Scene(scene_id="placeholder", dt=dt, current_step=num_history - 1, agents=agents)
+
+
+def _as_padding(graph: SceneGraph) -> SceneGraph:
+    """A copy of ``graph`` that fills a batch slot: no targets, no labels (its rows are never
+    read back), scene index -1."""
+    return graph.replace(
+        agent_is_target=np.zeros_like(graph.agent_is_target),
+        agent_future_mask=np.zeros_like(graph.agent_future_mask),
+        scene_index=np.int32(-1),
+    )
+
+
+def _restore_params(predictor: Predictor, directory: str, checkpoint: str | int) -> tuple[Any, int]:
+    config = predictor.config
+    ckpts = Checkpoints(
+        directory, keep=config.train.keep_checkpoints, best_metric=run_config.BEST_METRIC
+    )
+    try:
+        mesh = pipeline.make_mesh(jax.local_devices()[:1])
+        state, step = run_config.restore_state(
+            ckpts, config, predictor.model, predictor.example_batch(), mesh, checkpoint
+        )
+    finally:
+        ckpts.close()
+    return state.params, step
+
+
+def _length(items: Iterable[Any]) -> int | None:
+    try:
+        return len(items)  # type: ignore[arg-type]
+    except TypeError:
+        return None
