@@ -8,7 +8,7 @@ table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (prediction
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import cli, experiment, run_config
+from hdgt_jax import cli, evaluation, run_config
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
@@ -36,13 +36,14 @@ def main(argv):
         config = _CONFIG.value
         if config is None:
             config = run_config.load_run_config(run_config.check_workdir(_WORKDIR.value))
-        experiment.evaluate(
+        evaluation.evaluate(
             config,
             _WORKDIR.value,
             checkpoint=_CHECKPOINT.value,
             split=_SPLIT.value,
             submission=_SUBMISSION.value,
         )
+
 
 if __name__ == "__main__":
     app.run(main)

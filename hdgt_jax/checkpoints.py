@@ -21,6 +21,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 from absl import logging
+from jax.experimental import multihost_utils
 
 _MAX_REPORT = 1000  # characters of orbax's tree-mismatch report quoted in the error
 PERIODIC = "periodic"
@@ -203,10 +204,15 @@ class Checkpoints:
         return f"Readable checkpoints: {steps} (evaluate one with --checkpoint STEP or best)"
 
     def _set_aside(self, kind: str, step: int) -> str:
+        """Moves a checkpoint to ``damaged/`` (process 0 does, on the shared directory)."""
         manager = self.periodic if kind == PERIODIC else self.best
-        target = os.path.join(self.directory, DAMAGED, f"{kind}_{step}_{int(time.time())}")
-        os.makedirs(os.path.dirname(target), exist_ok=True)
-        os.replace(os.path.join(str(manager.directory), str(step)), target)
+        target = os.path.join(self.directory, DAMAGED, f"{kind}_{step}")
+        if jax.process_index() == 0:
+            target += f"_{int(time.time())}"
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            os.replace(os.path.join(str(manager.directory), str(step)), target)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices(f"checkpoint {kind} {step} set aside")
         manager.reload()
         return target
 

@@ -1,20 +1,33 @@
-"""Benchmark evaluation on host copies of predictions: per-target rows, the dataset's metric
-set, and submission files.
+"""Evaluating a trained run: the jitted model over a split, the generic metrics
+(``metrics.py``), the dataset's benchmark metric set and its submission files.
 
-``experiment.evaluate`` runs the jitted model over a split; for each batch it hands the host
-batch and prediction to ``target_rows`` and accumulates the dataset's benchmark metrics
-(``hdgt_jax.benchmark_metrics``) next to the generic ones of ``metrics.py``. Everything here
-is numpy in the scene's global frame.
+``evaluate`` (``evaluate.py``) restores a checkpoint and runs the model over a split; for each
+batch it hands the host batch and prediction to ``target_rows`` (numpy, the dataset's global
+frame) and accumulates the benchmark metrics (``hdgt_jax.benchmark_metrics``) next to the
+generic ones. The training loop (``experiment.py``) uses ``evaluate_metrics`` and the
+constant-velocity baseline.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
+import ml_collections
 import numpy as np
+import tqdm
+from jax.experimental import multihost_utils
 
+from hdgt_jax import metrics as metrics_lib
+from hdgt_jax import run_config, training
+from hdgt_jax.checkpoints import Checkpoints
+from hdgt_jax.data import pipeline
+from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Batch, Prediction
 
@@ -145,3 +158,246 @@ def write_submission(
         f"--submission: no submission format for dataset {dataset!r} "
         "(INTERACTION and Argoverse 2 have one)"
     )
+
+
+# ----------------------------------------------------------------------------------------
+# Evaluation
+# ----------------------------------------------------------------------------------------
+
+
+def evaluate_metrics(
+    eval_step: Any,
+    params: Any,
+    split: pipeline.CachedSplit,
+    batch_size: int,
+    mesh: jax.sharding.Mesh,
+    *,
+    desc: str = "eval",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Metrics of ``params`` over a whole split: ``{"overall": {...}, "<type>": {...}}``."""
+    accumulated = None
+    for batch in _device_batches(split, batch_size, mesh, desc=desc, progress=progress):
+        acc = eval_step(params, batch)
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+    return finalize(accumulated)
+
+
+def _device_batches(split, batch_size, mesh, *, desc, progress) -> Iterable[Batch]:
+    host = pipeline.eval_batches(
+        split, batch_size, process_index=jax.process_index(), process_count=jax.process_count()
+    )
+    num = pipeline.steps_per_epoch(len(split), batch_size)
+    with pipeline.Prefetcher(host, transform=lambda b: pipeline.shard_batch(b, mesh)) as feed:
+        yield from tqdm.tqdm(feed, total=num, desc=desc, leave=False, disable=not progress)
+
+
+def constant_velocity_metrics(
+    split: pipeline.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
+) -> dict[str, Any]:
+    """The constant-velocity baseline: every target keeps its last observed velocity.
+
+    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``; it is
+    scored as a single mode with probability 1 by the same metric code as the model.
+    """
+    accumulated = None
+    for batch in pipeline.eval_batches(split, batch_size):
+        vel = batch.agent_hist[..., -1, 2:4]  # [B, A, 2] agent frame, m/s
+        steps = np.arange(1, batch.agent_future.shape[-2] + 1) * dt
+        traj = steps[:, None] * vel[..., None, None, :]  # [B, A, 1, F, 2]
+        acc = metrics_lib.accumulate(
+            jnp.asarray(traj, jnp.float32),
+            jnp.zeros(traj.shape[:-2]),
+            batch.agent_future,
+            batch.agent_future_mask,
+            batch.agent_is_target,
+            batch.agent_type,
+            miss_threshold_m=miss_threshold_m,
+        )
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+    return finalize(accumulated)
+
+
+def evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    *,
+    checkpoint: str = "latest",
+    split: str = "val",
+    submission: str = "",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluates a checkpoint of the run in ``workdir`` on ``split``.
+
+    Prints a metrics table (overall and per agent type) and, for a real dataset, its own
+    benchmark metrics (``hdgt_jax.benchmark_metrics``); writes
+    ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
+    per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
+    selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
+    global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
+    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet).
+
+    Returns:
+      The content of the JSON file.
+    """
+    workdir = os.path.abspath(workdir)
+    run_config.check_eval_config(workdir, config)
+    ckpts = Checkpoints(
+        os.path.join(workdir, "checkpoints"),
+        keep=config.train.keep_checkpoints,
+        best_metric=run_config.BEST_METRIC,
+    )
+    ckpts.resolve(checkpoint)  # before the data are read
+    source, cached = run_config.load_split(config, workdir, split, progress=progress)
+    mesh = pipeline.make_mesh()
+    run_config.validate_config(config)
+    model = run_config.make_model(config.model, source.num_future)
+    sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
+    state, step = run_config.restore_state(ckpts, config, model, sample, mesh, checkpoint)
+    ckpts.close()
+    params = state.params
+
+    eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
+    predict = make_predict_fn(model)
+    bench = benchmark_module(config.data.dataset)
+    bench_kwargs = benchmark_kwargs(bench, config.model.num_modes) if bench else {}
+    bench_acc = bench.zeros() if bench else None
+    batch_size = config.train.eval_batch_size
+    accumulated, rows, targets = None, [], []
+    host_batches = pipeline.eval_batches(cached, batch_size)
+    for batch in _device_batches(cached, batch_size, mesh, desc=f"eval {split}", progress=progress):
+        acc = eval_step(params, batch)
+        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+        host, pred = next(host_batches), gather(predict(params, batch))
+        rows.append(scene_rows(host, pred, cached.scene_ids))
+        target = target_rows(host, pred) if bench or submission else {}
+        if bench:
+            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs))
+        if submission:
+            targets.append({k: target[k] for k in ("scene", "agent_id", "is_ego", "traj", "prob")})
+    result = finalize(accumulated)
+    out = {
+        **result["overall"],
+        **{k: v for k, v in result.items() if k != "overall"},
+        "split": split,
+        "checkpoint": str(checkpoint),
+        "step": int(step),
+        "selection": dict(GENERIC_SELECTION),
+    }
+    if bench:
+        out["benchmark"] = {
+            "dataset": config.data.dataset,
+            "metrics": _floats(bench.finalize(bench_acc)),
+            "selection": dict(bench.SELECTION),
+        }
+    if jax.process_index() == 0:
+        print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
+        if bench:
+            print(
+                format_benchmark(config.data.dataset, out["benchmark"]["metrics"], bench.HEADLINE)
+            )
+        eval_dir = os.path.join(workdir, "eval")
+        os.makedirs(eval_dir, exist_ok=True)
+        stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
+        with open(stem + ".json", "w") as f:
+            json.dump(json_safe(out), f, indent=2, allow_nan=False)
+        np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+        print(f"wrote {stem}.json and {stem}.npz")
+        if submission:
+            merged = {k: np.concatenate([t[k] for t in targets]) for k in targets[0]}
+            for path in write_submission(
+                config.data.dataset, submission, merged, cached.scene_meta
+            ):
+                print(f"wrote submission {path}")
+    return out
+
+
+def _floats(tree: Any) -> Any:
+    """Benchmark results as plain python numbers (nested dicts kept)."""
+    if isinstance(tree, Mapping):
+        return {k: _floats(v) for k, v in tree.items()}
+    if isinstance(tree, int | np.integer):
+        return int(tree)
+    return float(tree)
+
+
+def gather(tree: Any) -> Any:
+    """Host numpy copies of (possibly multi-host) global arrays, on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def scene_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """One row per real target agent of a batch (padding scenes have no targets)."""
+    b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
+    return {
+        "scene_id": np.asarray([scene_ids[i] for i in batch.scene_index[b]], dtype=str),
+        "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
+        "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
+        # Global frame: float64, since the scene origin may be millions of metres away.
+        "trajectories": np.asarray(pred.trajectories[b, a], np.float64)
+        + np.asarray(batch.scene_origin[b], np.float64)[:, None, None],
+        "probabilities": np.asarray(pred.probabilities[b, a], np.float32),
+    }
+
+
+def format_table(result: Mapping[str, Mapping[str, float]], *, title: str = "") -> str:
+    """A plain-text table: one row per group (overall, agent types), one column per metric."""
+    columns = ("minADE", "minFDE", "MR", "brier_minFDE", "num_targets")
+    lines = [title] if title else []
+    lines.append(f"{'':<12}" + "".join(f"{c:>14}" for c in columns))
+    for group, values in result.items():
+        cells = []
+        for c in columns:
+            v = values.get(c, float("nan"))
+            cells.append(f"{int(v):>14d}" if c == "num_targets" else f"{v:>14.4f}")
+        lines.append(f"{group:<12}" + "".join(cells))
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------
+# Small helpers
+# ----------------------------------------------------------------------------------------
+
+
+def format_overall(result: Mapping[str, Any]) -> str:
+    o = result["overall"]
+    return (
+        f"minADE {o['minADE']:.3f} m, minFDE {o['minFDE']:.3f} m, MR {o['MR']:.3f} "
+        f"({int(o['num_targets'])} targets)"
+    )
+
+
+def to_floats(metrics: Mapping[str, Any]) -> dict[str, float]:
+    return {k: float(np.asarray(v)) for k, v in metrics.items()}
+
+
+def finalize(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
+    """Host floats of ``metrics.finalize``, groups in ``metrics.GROUPS`` order (overall
+    first); ``num_targets`` as int."""
+    result = metrics_lib.finalize(jax.device_get(accumulated))
+    out = {}
+    for group in metrics_lib.GROUPS:
+        values = {k: float(np.asarray(v)) for k, v in result[group].items()}
+        values["num_targets"] = int(values["num_targets"])
+        out[group] = values
+    return out
+
+
+def without_empty_groups(tree: Mapping[str, Any]) -> dict[str, Any]:
+    """Drops metric groups without targets (their metrics are NaN) anywhere in ``tree``."""
+    return {
+        k: without_empty_groups(v) if isinstance(v, Mapping) else v
+        for k, v in tree.items()
+        if not (isinstance(v, Mapping) and v.get("num_targets", 1) == 0)
+    }
+
+
+def json_safe(tree: Any) -> Any:
+    """NaN -> None, so the file is strict JSON (groups without targets have no mean)."""
+    if isinstance(tree, Mapping):
+        return {k: json_safe(v) for k, v in tree.items()}
+    if isinstance(tree, float) and not math.isfinite(tree):
+        return None
+    return tree

@@ -1,6 +1,7 @@
-"""Training and evaluation runs: a config and a workdir in, checkpoints, logs and plots out.
+"""Training runs: a config and a workdir in, checkpoints, logs and plots out (a trained run is
+evaluated by ``evaluation.evaluate``).
 
-With ``run_config`` it is the one place that reads the config; everything below it takes
+With ``run_config`` and ``evaluation`` it is where the config is read; everything below takes
 plain arguments. Workdir layout (see the README)::
 
   config.json  run.lock  metrics.jsonl  tensorboard/  plots/  checkpoints/{periodic,best}/
@@ -11,14 +12,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import re
 import signal
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -129,16 +129,16 @@ def _train(
     )
     eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
     predict = make_predict_fn(model)
-    baseline = constant_velocity_metrics(
+    baseline = evaluation.constant_velocity_metrics(
         val_split,
         train_source.dt,
         config.train.eval_batch_size,
         miss_threshold_m=config.train.miss_threshold_m,
     )
-    print("constant-velocity baseline on val: " + _format_overall(baseline))
+    print("constant-velocity baseline on val: " + evaluation.format_overall(baseline))
     writer = MetricWriter(workdir, start_step=start_step, enabled=chief)
     if start_step == 0:
-        writer.write(0, {"baseline": {"val": _without_empty_groups(baseline)}})
+        writer.write(0, {"baseline": {"val": evaluation.without_empty_groups(baseline)}})
     loop = _Loop(
         config=config,
         workdir=workdir,
@@ -250,9 +250,9 @@ class _Loop:
                 if evaluate:
                     val = self._evaluate(state, step)
                     row["val"] = val
-                    bar.write(f"step {step}: val " + _format_overall(val))
+                    bar.write(f"step {step}: val " + evaluation.format_overall(val))
                 if row:
-                    self.writer.write(step, _without_empty_groups(row))
+                    self.writer.write(step, evaluation.without_empty_groups(row))
                 if save or val is not None:
                     self._save(state, step, val, periodic=save)
                     last_save = time.monotonic()
@@ -283,7 +283,7 @@ class _Loop:
         first step with a non-finite scalar (loss parts, gradient norm)."""
         host = []
         for step, m in jax.device_get(unchecked):
-            values = _to_floats({k: v for k, v in m.items() if k != "accumulators"})
+            values = evaluation.to_floats({k: v for k, v in m.items() if k != "accumulators"})
             host.append((step, values, m["accumulators"]))
         for step, values, _ in host:
             bad = {k: v for k, v in values.items() if not math.isfinite(v)}
@@ -303,7 +303,7 @@ class _Loop:
 
     def _evaluate(self, state: Any, step: int) -> dict[str, Any]:
         train = self.config.train
-        result = evaluate_metrics(
+        result = evaluation.evaluate_metrics(
             self.eval_step,
             state.params,
             self.val_split,
@@ -324,7 +324,7 @@ class _Loop:
         local = self.val_split.batch(
             pipeline.process_slice(indices, jax.process_index(), jax.process_count())
         )
-        pred = gather(self.predict(params, pipeline.shard_batch(local, self.mesh)))
+        pred = evaluation.gather(self.predict(params, pipeline.shard_batch(local, self.mesh)))
         if not self.chief:
             return
         os.makedirs(os.path.join(self.workdir, "plots"), exist_ok=True)
@@ -348,7 +348,7 @@ class _Loop:
             "epoch": epoch,
             "index_in_epoch": index,
             "rng": np.asarray(jax.random.key_data(self.train_rng)).tolist(),
-            "val": _json_safe(val),
+            "val": evaluation.json_safe(val),
         }
         if periodic and step not in self.ckpts.periodic.all_steps():
             self.ckpts.save(step, state, extra)
@@ -396,253 +396,8 @@ def poison_batch(batch: Batch) -> Batch:
     return batch.replace(agent_hist=np.full_like(batch.agent_hist, np.nan))
 
 
-# ----------------------------------------------------------------------------------------
-# Evaluation
-# ----------------------------------------------------------------------------------------
-
-
-def evaluate_metrics(
-    eval_step: Any,
-    params: Any,
-    split: pipeline.CachedSplit,
-    batch_size: int,
-    mesh: jax.sharding.Mesh,
-    *,
-    desc: str = "eval",
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Metrics of ``params`` over a whole split: ``{"overall": {...}, "<type>": {...}}``."""
-    accumulated = None
-    for batch in _device_batches(split, batch_size, mesh, desc=desc, progress=progress):
-        acc = eval_step(params, batch)
-        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-    return finalize(accumulated)
-
-
-def _device_batches(split, batch_size, mesh, *, desc, progress) -> Iterable[Batch]:
-    host = pipeline.eval_batches(
-        split, batch_size, process_index=jax.process_index(), process_count=jax.process_count()
-    )
-    num = pipeline.steps_per_epoch(len(split), batch_size)
-    with pipeline.Prefetcher(host, transform=lambda b: pipeline.shard_batch(b, mesh)) as feed:
-        yield from tqdm.tqdm(feed, total=num, desc=desc, leave=False, disable=not progress)
-
-
-def constant_velocity_metrics(
-    split: pipeline.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
-) -> dict[str, Any]:
-    """The constant-velocity baseline: every target keeps its last observed velocity.
-
-    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``; it is
-    scored as a single mode with probability 1 by the same metric code as the model.
-    """
-    accumulated = None
-    for batch in pipeline.eval_batches(split, batch_size):
-        vel = batch.agent_hist[..., -1, 2:4]  # [B, A, 2] agent frame, m/s
-        steps = np.arange(1, batch.agent_future.shape[-2] + 1) * dt
-        traj = steps[:, None] * vel[..., None, None, :]  # [B, A, 1, F, 2]
-        acc = metrics_lib.accumulate(
-            jnp.asarray(traj, jnp.float32),
-            jnp.zeros(traj.shape[:-2]),
-            batch.agent_future,
-            batch.agent_future_mask,
-            batch.agent_is_target,
-            batch.agent_type,
-            miss_threshold_m=miss_threshold_m,
-        )
-        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-    return finalize(accumulated)
-
-
-def evaluate(
-    config: ml_collections.ConfigDict,
-    workdir: str,
-    *,
-    checkpoint: str = "latest",
-    split: str = "val",
-    submission: str = "",
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Evaluates a checkpoint of the run in ``workdir`` on ``split``.
-
-    Prints a metrics table (overall and per agent type) and, for a real dataset, its own
-    benchmark metrics (``hdgt_jax.benchmark_metrics``); writes
-    ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
-    per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
-    selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
-    global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
-    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet).
-
-    Returns:
-      The content of the JSON file.
-    """
-    workdir = os.path.abspath(workdir)
-    run_config.check_eval_config(workdir, config)
-    ckpts = Checkpoints(
-        os.path.join(workdir, "checkpoints"),
-        keep=config.train.keep_checkpoints,
-        best_metric=run_config.BEST_METRIC,
-    )
-    ckpts.resolve(checkpoint)  # before the data are read
-    source, cached = run_config.load_split(config, workdir, split, progress=progress)
-    mesh = pipeline.make_mesh()
-    run_config.validate_config(config)
-    model = run_config.make_model(config.model, source.num_future)
-    sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
-    state, step = run_config.restore_state(ckpts, config, model, sample, mesh, checkpoint)
-    ckpts.close()
-    params = state.params
-
-    eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
-    predict = make_predict_fn(model)
-    bench = evaluation.benchmark_module(config.data.dataset)
-    bench_kwargs = evaluation.benchmark_kwargs(bench, config.model.num_modes) if bench else {}
-    bench_acc = bench.zeros() if bench else None
-    batch_size = config.train.eval_batch_size
-    accumulated, rows, targets = None, [], []
-    host_batches = pipeline.eval_batches(cached, batch_size)
-    for batch in _device_batches(cached, batch_size, mesh, desc=f"eval {split}", progress=progress):
-        acc = eval_step(params, batch)
-        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-        host, pred = next(host_batches), gather(predict(params, batch))
-        rows.append(_target_rows(host, pred, cached.scene_ids))
-        target = evaluation.target_rows(host, pred) if bench or submission else {}
-        if bench:
-            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs))
-        if submission:
-            targets.append({k: target[k] for k in ("scene", "agent_id", "is_ego", "traj", "prob")})
-    result = finalize(accumulated)
-    out = {
-        **result["overall"],
-        **{k: v for k, v in result.items() if k != "overall"},
-        "split": split,
-        "checkpoint": str(checkpoint),
-        "step": int(step),
-        "selection": dict(evaluation.GENERIC_SELECTION),
-    }
-    if bench:
-        out["benchmark"] = {
-            "dataset": config.data.dataset,
-            "metrics": _floats(bench.finalize(bench_acc)),
-            "selection": dict(bench.SELECTION),
-        }
-    if jax.process_index() == 0:
-        print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
-        if bench:
-            print(
-                evaluation.format_benchmark(
-                    config.data.dataset, out["benchmark"]["metrics"], bench.HEADLINE
-                )
-            )
-        eval_dir = os.path.join(workdir, "eval")
-        os.makedirs(eval_dir, exist_ok=True)
-        stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
-        with open(stem + ".json", "w") as f:
-            json.dump(_json_safe(out), f, indent=2, allow_nan=False)
-        np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
-        print(f"wrote {stem}.json and {stem}.npz")
-        if submission:
-            merged = {k: np.concatenate([t[k] for t in targets]) for k in targets[0]}
-            for path in evaluation.write_submission(
-                config.data.dataset, submission, merged, cached.scene_meta
-            ):
-                print(f"wrote submission {path}")
-    return out
-
-
-def _floats(tree: Any) -> Any:
-    """Benchmark results as plain python numbers (nested dicts kept)."""
-    if isinstance(tree, Mapping):
-        return {k: _floats(v) for k, v in tree.items()}
-    if isinstance(tree, int | np.integer):
-        return int(tree)
-    return float(tree)
-
-
-def gather(tree: Any) -> Any:
-    """Host numpy copies of (possibly multi-host) global arrays, on every process."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)
-    return multihost_utils.process_allgather(tree, tiled=True)
-
-
-def _target_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """One row per real target agent of a batch (padding scenes have no targets)."""
-    b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
-    return {
-        "scene_id": np.asarray([scene_ids[i] for i in batch.scene_index[b]], dtype=str),
-        "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
-        "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
-        # Global frame: float64, since the scene origin may be millions of metres away.
-        "trajectories": np.asarray(pred.trajectories[b, a], np.float64)
-        + np.asarray(batch.scene_origin[b], np.float64)[:, None, None],
-        "probabilities": np.asarray(pred.probabilities[b, a], np.float32),
-    }
-
-
-def format_table(result: Mapping[str, Mapping[str, float]], *, title: str = "") -> str:
-    """A plain-text table: one row per group (overall, agent types), one column per metric."""
-    columns = ("minADE", "minFDE", "MR", "brier_minFDE", "num_targets")
-    lines = [title] if title else []
-    lines.append(f"{'':<12}" + "".join(f"{c:>14}" for c in columns))
-    for group, values in result.items():
-        cells = []
-        for c in columns:
-            v = values.get(c, float("nan"))
-            cells.append(f"{int(v):>14d}" if c == "num_targets" else f"{v:>14.4f}")
-        lines.append(f"{group:<12}" + "".join(cells))
-    return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------------------
-# Small helpers
-# ----------------------------------------------------------------------------------------
-
-
-def _format_overall(result: Mapping[str, Any]) -> str:
-    o = result["overall"]
-    return (
-        f"minADE {o['minADE']:.3f} m, minFDE {o['minFDE']:.3f} m, MR {o['MR']:.3f} "
-        f"({int(o['num_targets'])} targets)"
-    )
-
-
 def _curve_baseline(baseline: Mapping[str, Any]) -> dict[str, float]:
     return {k: baseline["overall"][k] for k in ("minADE", "minFDE")}
-
-
-def _to_floats(metrics: Mapping[str, Any]) -> dict[str, float]:
-    return {k: float(np.asarray(v)) for k, v in metrics.items()}
-
-
-def finalize(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
-    """Host floats of ``metrics.finalize``, groups in ``metrics.GROUPS`` order (overall
-    first); ``num_targets`` as int."""
-    result = metrics_lib.finalize(jax.device_get(accumulated))
-    out = {}
-    for group in metrics_lib.GROUPS:
-        values = {k: float(np.asarray(v)) for k, v in result[group].items()}
-        values["num_targets"] = int(values["num_targets"])
-        out[group] = values
-    return out
-
-
-def _without_empty_groups(tree: Mapping[str, Any]) -> dict[str, Any]:
-    """Drops metric groups without targets (their metrics are NaN) anywhere in ``tree``."""
-    return {
-        k: _without_empty_groups(v) if isinstance(v, Mapping) else v
-        for k, v in tree.items()
-        if not (isinstance(v, Mapping) and v.get("num_targets", 1) == 0)
-    }
-
-
-def _json_safe(tree: Any) -> Any:
-    """NaN -> None, so the file is strict JSON (groups without targets have no mean)."""
-    if isinstance(tree, Mapping):
-        return {k: _json_safe(v) for k, v in tree.items()}
-    if isinstance(tree, float) and not math.isfinite(tree):
-        return None
-    return tree
 
 
 class _Window:
@@ -659,7 +414,7 @@ class _Window:
     def summary(self) -> dict[str, float]:
         out = {k: float(np.mean([r[k] for r in self.rows])) for k in self.rows[0]}
         out["lr"] = out.pop("learning_rate")  # the mean over the window's updates
-        overall = finalize(self.acc)["overall"]
+        overall = evaluation.finalize(self.acc)["overall"]
         out.update({k: overall[k] for k in ("minADE", "minFDE", "MR")})
         return out
 

@@ -324,26 +324,10 @@ def _validate_scene(scene: Scene) -> None:
     for name in ("xy", "vel", "heading", "length", "width"):
         values = getattr(a, name)
         finite = np.isfinite(values) if values.ndim == 2 else np.isfinite(values).all(-1)
-        bad_mask = a.valid & ~finite
-        if bad_mask.any():
-            i, s = np.argwhere(bad_mask)[0]
-            _fail(
-                scene,
-                f"agents.{name}",
-                f"non-finite value {values[i, s]!r} in a valid state "
-                f"(agent id {int(a.ids[i])}, step {int(s)})",
-            )
-
+        _check_valid_states(scene, name, ~finite, "non-finite value")
     for name in ("length", "width"):
-        negative = a.valid & (getattr(a, name) < 0)
-        if negative.any():
-            i, s = np.argwhere(negative)[0]
-            _fail(
-                scene,
-                f"agents.{name}",
-                f"negative value {float(getattr(a, name)[i, s])} in a valid state (agent id "
-                f"{int(a.ids[i])}, step {int(s)}); use 0 for unknown ({_REPAIR})",
-            )
+        hint = f"; use 0 for unknown ({_REPAIR})"
+        _check_valid_states(scene, name, getattr(a, name) < 0, "negative value", hint)
 
     _validate_lanes(scene)
     _validate_signs(scene)
@@ -364,6 +348,22 @@ _AGENT_DTYPE_KINDS = {
     "valid": ("b", "bool"),
     "is_target": ("b", "bool"),
 }
+
+
+def _check_valid_states(
+    scene: Scene, name: str, bad: np.ndarray, what: str, hint: str = ""
+) -> None:
+    """Fails on the first valid state of ``agents.<name>`` where ``bad`` [N, T] holds."""
+    bad = scene.agents.valid & bad
+    if bad.any():
+        i, s = np.argwhere(bad)[0]
+        value = np.asarray(getattr(scene.agents, name)[i, s]).tolist()
+        _fail(
+            scene,
+            f"agents.{name}",
+            f"{what} {value!r} in a valid state (agent id {int(scene.agents.ids[i])}, "
+            f"step {int(s)}){hint}",
+        )
 
 
 def _check_kind(scene: Scene, field: str, value: Any, kinds: str, name: str) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from hdgt_jax import experiment, run_config
+from hdgt_jax import evaluation, experiment, run_config
 from hdgt_jax.data import argoverse2, interaction, pipeline, waymo
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.inspect import coverage
@@ -234,7 +234,7 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     config = _tiny(config, DATA_DIRS[dataset](tmp_path / "data"))
     workdir = tmp_path / "run"
     experiment.train_and_evaluate(config, str(workdir))
-    result = experiment.evaluate(config, str(workdir), split="val", progress=False)
+    result = evaluation.evaluate(config, str(workdir), split="val", progress=False)
     out = capsys.readouterr().out
     assert f"{dataset} benchmark metrics" in out
     assert result["num_targets"] == VAL_TARGETS[dataset]
@@ -248,7 +248,7 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     if dataset == "waymo":
         return  # Waymo has no submission file format of ours
     sub = tmp_path / ("sub.parquet" if dataset == "argoverse2" else "sub")
-    test = experiment.evaluate(
+    test = evaluation.evaluate(
         config, str(workdir), split="test", submission=str(sub), progress=False
     )
     assert test["num_targets"] == 0  # no future labels in the test split

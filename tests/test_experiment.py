@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from configs import tiny
-from hdgt_jax import experiment
+from hdgt_jax import evaluation, experiment
 from hdgt_jax.data import pipeline
 from tests.conftest import run_script
 
@@ -164,7 +164,7 @@ def test_evaluate_refuses_another_model(trained):
     config = tiny.get_config()
     config.model.num_modes = 4
     with pytest.raises(ValueError, match="model.num_modes: 3 -> 4"):
-        experiment.evaluate(config, str(workdir))
+        evaluation.evaluate(config, str(workdir))
 
 
 def test_interval_fields_are_checked(tmp_path):

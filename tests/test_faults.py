@@ -1,6 +1,7 @@
 """Fault injection on configs/tiny.py: a run that is stopped by SIGTERM, killed by SIGKILL while
-it writes a checkpoint, resumed from a damaged checkpoint and a torn log, and raced by a second
-run on its workdir ends with exactly the parameters and log rows of an uninterrupted run.
+it writes a checkpoint and at a random moment, resumed from a damaged checkpoint and a torn
+log, and raced by a second run on its workdir ends with exactly the parameters and log rows of
+an uninterrupted run.
 Damaged caches and workdir locks are checked in-process.
 
 The runs go through ``train.py`` in subprocesses sharing one persistent XLA compilation
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -40,10 +42,10 @@ def env(subprocess_env) -> dict[str, str]:
     return subprocess_env
 
 
-def _start(workdir: Path, env: dict[str, str], log: Path) -> subprocess.Popen:
+def _start(workdir: Path, env: dict[str, str], log: Path, *extra: str) -> subprocess.Popen:
     out = open(log, "w")  # noqa: SIM115 - closed when the process is reaped
     return subprocess.Popen(
-        [sys.executable, "train.py", f"--workdir={workdir}", *FLAGS],
+        [sys.executable, "train.py", f"--workdir={workdir}", *FLAGS, *extra],
         cwd=REPO,
         env=env,
         stdout=out,
@@ -91,7 +93,8 @@ def baseline(tiny_run) -> Path:
 
 def test_interrupted_damaged_and_raced_run_ends_like_an_uninterrupted_one(baseline, env, tmp_path):
     workdir = tmp_path / "run"
-    logs = {name: tmp_path / f"{name}.log" for name in ("first", "second", "killed", "last")}
+    names = ("first", "second", "killed", "anywhere", "last")
+    logs = {name: tmp_path / f"{name}.log" for name in names}
 
     # 1. A run starts; a second run on the same workdir is refused at once, naming it.
     first = _start(workdir, env, logs["first"])
@@ -133,14 +136,21 @@ def test_interrupted_damaged_and_raced_run_ends_like_an_uninterrupted_one(baseli
     assert code == -signal.SIGKILL
     assert "dropped its torn last line" in out, out[-3000:]
 
-    # 4. The newest finished checkpoint is damaged on disk (truncated array files).
+    # 4. Another resume is killed at a random moment (seeded: startup, a step, a save...).
+    anywhere = _start(workdir, env, logs["anywhere"])
+    time.sleep(random.Random(0).uniform(2.0, 12.0))
+    anywhere.send_signal(signal.SIGKILL)
+    anywhere.wait(timeout=60)
+
+    # 5. The newest finished checkpoint is damaged on disk (truncated array files). The last
+    #    resume also checkpoints by time (every step: the interval is a microsecond).
     steps = _steps(workdir)
     assert len(steps) >= 2, steps
     damaged = steps[-1]
     for path in (_periodic(workdir) / str(damaged) / "state").rglob("*"):
         if path.is_file() and path.parent.name == "d":
             path.write_bytes(path.read_bytes()[:8])
-    last = _start(workdir, env, logs["last"])
+    last = _start(workdir, env, logs["last"], "--config.train.checkpoint_every_minutes=1e-8")
     code, out = _finish(last, logs["last"])
     assert code == 0, out[-5000:]
     assert f"periodic/{damaged} cannot be read" in out
@@ -151,7 +161,9 @@ def test_interrupted_damaged_and_raced_run_ends_like_an_uninterrupted_one(baseli
         for p in (workdir / "checkpoints" / "damaged").iterdir()
     )
 
-    # 5. The same parameters, bit for bit, and the same log rows as the uninterrupted run.
+    assert _steps(workdir)[-3:] == [STEPS - 2, STEPS - 1, STEPS]  # time-based: every step
+
+    # 6. The same parameters, bit for bit, and the same log rows as the uninterrupted run.
     for got, want in zip(
         jax.tree.leaves(_params(workdir, STEPS)),
         jax.tree.leaves(_params(baseline, STEPS)),

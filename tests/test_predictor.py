@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from configs import tiny
-from hdgt_jax import Predictor, ScenePrediction, experiment, predict, run_config, training
+from hdgt_jax import Predictor, ScenePrediction, evaluation, predict, run_config, training
 from hdgt_jax import export as export_lib
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline, synthetic
@@ -156,7 +156,7 @@ def test_predictions_equal_the_evaluation_path(predictor, run):
     rows = []
     for batch in pipeline.eval_batches(cached, BATCH):
         pred = jax.device_get(predictor.predict_fn(predictor.params, batch))
-        rows.append(experiment._target_rows(batch, pred, cached.scene_ids))
+        rows.append(evaluation.scene_rows(batch, pred, cached.scene_ids))
     expected = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
 
     got = predictor.predict(_val_scenes(config))
