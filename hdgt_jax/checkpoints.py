@@ -168,21 +168,22 @@ class Checkpoints:
             state=ocp.args.StandardRestore(abstract_state), extra=ocp.args.JsonRestore()
         )
         where = os.path.join(str(manager.directory), str(step))
-        on_disk = _saved_tree(where)
-        if on_disk is None:
-            raise DamagedCheckpointError(
-                f"checkpoint {where} cannot be read: its state metadata "
-                f"({STATE_METADATA}) is missing or damaged. {self._others(manager, step)}"
-            )
-        mismatch = _tree_mismatch(on_disk, abstract_state)
-        if mismatch:
-            raise ValueError(
-                f"checkpoint {where} does not fit the train state built from the config: it "
-                f"was written for another model (config or code version): {mismatch}"
-            )
         try:
             restored = manager.restore(step, args=args)
         except Exception as e:  # noqa: BLE001 - orbax / tensorstore raise many types
+            # Only now read the saved tree (a successful restore needs no second read).
+            on_disk = _saved_tree(where)
+            if on_disk is None:
+                raise DamagedCheckpointError(
+                    f"checkpoint {where} cannot be read: its state metadata "
+                    f"({STATE_METADATA}) is missing or damaged. {self._others(manager, step)}"
+                ) from e
+            mismatch = _tree_mismatch(on_disk, abstract_state)
+            if mismatch:
+                raise ValueError(
+                    f"checkpoint {where} does not fit the train state built from the config: "
+                    f"it was written for another model (config or code version): {mismatch}"
+                ) from e
             raise DamagedCheckpointError(
                 f"checkpoint {where} cannot be read: its files are truncated or corrupted "
                 f"({type(e).__name__}: {_summary(e)}). {self._others(manager, step)}"

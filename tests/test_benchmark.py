@@ -1,0 +1,48 @@
+"""The benchmark's reference workload W has exactly the real counts it claims (no timings
+here: speed numbers come from ``python -m hdgt_jax.benchmark``)."""
+
+import numpy as np
+import pytest
+
+from hdgt_jax import benchmark
+from hdgt_jax.types import AgentType, EdgeType, collate
+
+
+def test_w_scene_has_the_reference_node_and_edge_counts_within_its_padding():
+    cfg = benchmark.w_graph_config()
+    g = benchmark.w_graph(0, cfg)
+    g.validate()
+    assert int(g.agent_mask.sum()) == 64 and int(g.agent_is_target.sum()) == 8
+    types = g.agent_type[g.agent_mask]
+    assert {t: int((types == t).sum()) for t in benchmark.W_AGENTS} == benchmark.W_AGENTS
+    assert int(g.lane_mask.sum()) == 200 and int(g.sign_mask.sum()) == 40
+    assert g.agent_hist.shape[-2] == 11 and g.agent_future.shape[-2] == 80
+    for name, count in benchmark.W_EDGES.items():
+        es = g.edges[name]
+        assert int(es.mask.sum()) == count, name
+        et = EdgeType(name)
+        n_src = int(getattr(g, f"{et.src}_mask").sum())
+        assert (es.src[es.mask] < n_src).all(), name  # sources are real nodes
+        # Padding ~10 % above the mean in-degree: nothing is cut.
+        assert int(g.num_truncated[name]) == 0, name
+    assert sum(benchmark.W_EDGES.values()) == 7278
+    a2a = g.edges["agent2agent"]
+    assert (a2a.src[:64, 0] == np.arange(64)).all()  # the self-loops
+    assert cfg.max_agents >= 64 and cfg.max_lanes >= 200 and cfg.max_signs >= 40
+    assert int(AgentType.VEHICLE) in {int(t) for t in types}
+
+
+def test_padding_efficiency_counts_real_over_padded_slots():
+    batch = collate([benchmark.w_graph(s) for s in range(2)])
+    eff = benchmark.padding_efficiency(batch)
+    assert eff["real_edges_per_scene"] == 7278
+    cfg = benchmark.w_graph_config()
+    assert eff["agent"] == pytest.approx(64 / cfg.max_agents)
+    assert eff["lane2agent"] == pytest.approx(
+        1886 / (cfg.max_agents * cfg.max_in_edges["lane2agent"])
+    )
+
+
+def test_unknown_workload_is_a_clear_error():
+    with pytest.raises(ValueError, match="not W, synthetic or an existing config file"):
+        benchmark.workload("nope.py")
