@@ -39,6 +39,7 @@ import math
 import os
 import resource
 import statistics
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -222,6 +223,8 @@ class Workload:
 
 
 def _load_config(path: str) -> ml_collections.ConfigDict:
+    if REPO not in sys.path:  # config files import ``configs.default``
+        sys.path.insert(0, REPO)
     spec = importlib.util.spec_from_file_location("benchmark_config", path)
     if spec is None or spec.loader is None:
         raise ValueError(f"--workload {path!r}: not W, synthetic or a config file")
