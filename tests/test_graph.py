@@ -306,18 +306,30 @@ def _one_lane_scene(lanes):
 
 @settings(max_examples=20, deadline=None)
 @given(length=st.floats(1.0, 200.0), split=st.floats(3.0, 40.0), n_pts=st.integers(2, 50))
-def test_split_polyline_pieces_are_short_and_cover_the_line(length, split, n_pts):
+def test_split_pieces_are_short_cover_the_line_and_are_resampled_along_it(length, split, n_pts):
     s = np.sort(np.concatenate([[0.0, length], np.linspace(0, length, n_pts)[1:-1]]))
     line = np.stack([s, 0.01 * s**1.5], -1)
-    pieces = pl.split_polyline(line, split)
-    lengths = [pl.arc_length(p)[-1] for p in pieces]
-    assert len(pieces) == max(1, int(np.ceil(pl.arc_length(line)[-1] / split - 1e-9)))
-    assert max(lengths) <= split + 1e-9
-    np.testing.assert_allclose(sum(lengths), pl.arc_length(line)[-1], rtol=1e-9)
-    np.testing.assert_allclose(pieces[0][0], line[0])
-    np.testing.assert_allclose(pieces[-1][-1], line[-1])
-    for a, b in zip(pieces[:-1], pieces[1:], strict=True):
-        np.testing.assert_allclose(a[-1], b[0])
+    total = pl.arc_length(line)[-1]
+    pieces = pl.split_and_resample(line, split, 7)
+    n = len(pieces.cuts) - 1
+    assert n == max(1, int(np.ceil(total / split - 1e-9)))
+    assert np.diff(pieces.cuts).max() <= split + 1e-9
+    np.testing.assert_allclose(pieces.cuts[[0, -1]], [0.0, total], atol=1e-9)
+    np.testing.assert_allclose(pieces.first[0], line[0])
+    np.testing.assert_allclose(pieces.last[-1], line[-1])
+    np.testing.assert_allclose(pieces.last[:-1], pieces.first[1:])  # shared cut points
+    np.testing.assert_allclose(pieces.points[:, 0], pieces.first)
+    np.testing.assert_allclose(pieces.points[:, -1], pieces.last)
+    # Samples equally spaced in arc length: on this gently curved line each chord is at most
+    # (and nearly) the piece's length / 6.
+    chords = np.linalg.norm(np.diff(pieces.points, axis=1), axis=-1)  # [n, 6]
+    expected = np.broadcast_to(np.diff(pieces.cuts)[:, None] / 6, chords.shape)
+    np.testing.assert_allclose(chords, expected, rtol=1e-2)
+    # Reference: the middle point in arc length, the first -> last direction.
+    mid = pl.interpolate_at(line, (pieces.cuts[:-1] + pieces.cuts[1:]) / 2)
+    np.testing.assert_allclose(pieces.reference[:, :2], mid)
+    d = pieces.last - pieces.first
+    np.testing.assert_allclose(pieces.reference[:, 2], np.arctan2(d[:, 1], d[:, 0]))
 
 
 def test_lane_pieces_chain_through_prev_next_and_keep_lane_topology():

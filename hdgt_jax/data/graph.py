@@ -203,36 +203,35 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
 
 def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     """Splits lanes into pieces and maps their topology onto the pieces."""
-    pieces, owner, order = [], [], []
-    first_piece, last_piece, lane_pieces = {}, {}, {}
+    lines = {lane.id: np.asarray(lane.centerline, np.float64) for lane in scene.lanes}
+    split = {
+        lane.id: pl.split_and_resample(lines[lane.id], cfg.lane_split_m, cfg.lane_points)
+        for lane in scene.lanes
+    }
+    lane_pieces, owner, order, start = {}, [], [], 0
     for lane in scene.lanes:
-        split = pl.split_polyline(np.asarray(lane.centerline, np.float64), cfg.lane_split_m)
-        ids = list(range(len(pieces), len(pieces) + len(split)))
-        lane_pieces[lane.id] = ids
-        first_piece[lane.id], last_piece[lane.id] = ids[0], ids[-1]
-        pieces.extend(split)
-        owner.extend([lane] * len(split))
-        order.extend(range(len(split)))
-    n = len(pieces)
+        count = len(split[lane.id].cuts) - 1
+        lane_pieces[lane.id] = np.arange(start, start + count)
+        owner.extend([lane] * count)
+        order.extend(range(count))
+        start += count
+    n = start
     adjacency = {rel: np.zeros((n, n), bool) for rel in _LANE_RELATIONS}  # [dst, src]
     for p, (lane, k) in enumerate(zip(owner, order, strict=True)):
         ids = lane_pieces[lane.id]
-        nxt = [ids[k + 1]] if k + 1 < len(ids) else [first_piece[j] for j in lane.next]
-        prv = [ids[k - 1]] if k > 0 else [last_piece[j] for j in lane.prev]
+        nxt = [ids[k + 1]] if k + 1 < len(ids) else [lane_pieces[j][0] for j in lane.next]
+        prv = [ids[k - 1]] if k > 0 else [lane_pieces[j][-1] for j in lane.prev]
         adjacency[EdgeType.LANE_NEXT][p, nxt] = True
         adjacency[EdgeType.LANE_PREV][p, prv] = True
+    for lane in scene.lanes:
         for rel, ids_of in ((EdgeType.LANE_LEFT, lane.left), (EdgeType.LANE_RIGHT, lane.right)):
             for other in ids_of:
-                adjacency[rel][
-                    p, _overlapping_pieces(pieces[p], scene, other, lane_pieces, pieces)
-                ] = True
-    ref = np.array([pl.polyline_reference(p) for p in pieces]).reshape(n, 3)
-    points = np.array(
-        [
-            geometry.to_local(pl.resample_polyline(p, cfg.lane_points), r)
-            for p, r in zip(pieces, ref, strict=True)
-        ]
-    ).reshape(n, cfg.lane_points, 2)
+                overlap = _overlapping_pieces(split[lane.id], lines[other], split[other])
+                adjacency[rel][np.ix_(lane_pieces[lane.id], lane_pieces[other])] |= overlap
+    parts = [split[lane.id] for lane in scene.lanes]
+    ref = np.concatenate([np.zeros((0, 3))] + [q.reference for q in parts])
+    samples = np.concatenate([np.zeros((0, cfg.lane_points, 2))] + [q.points for q in parts])
+    points = geometry.to_local(samples, ref[:, None])
     light = np.array(
         [
             np.zeros(scene.num_history, np.int32) if lane.light is None else lane.light
@@ -251,20 +250,15 @@ def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     }
 
 
-def _overlapping_pieces(piece, scene, other_id, lane_pieces, pieces) -> list[int]:
-    """Pieces of lane ``other_id`` whose arc-length span overlaps the projection of ``piece``
-    onto that lane; none where the piece lies beyond the neighbour's ends."""
-    other = next(lane for lane in scene.lanes if lane.id == other_id)
-    line = np.asarray(other.centerline, np.float64)
-    s = pl.project_arc_length(line, np.stack([piece[0], piece[-1]]))
-    lo, hi = s.min(), s.max()
-    ids = lane_pieces[other_id]
-    bounds = np.linspace(0.0, pl.arc_length(line)[-1], len(ids) + 1)
-    return [
-        pid
-        for pid, a, b in zip(ids, bounds[:-1], bounds[1:], strict=True)
-        if min(hi, b) - max(lo, a) > 1e-6
-    ]
+def _overlapping_pieces(pieces: pl.Pieces, other: np.ndarray, other_pieces: pl.Pieces):
+    """[n, m] whether piece i of a lane overlaps piece j of its neighbour ``other``: the
+    arc-length span of piece i's end points projected onto the neighbour meets piece j's
+    span (no overlap where the piece lies beyond the neighbour's ends)."""
+    ends = np.stack([pieces.first, pieces.last], axis=1).reshape(-1, 2)
+    s = pl.project_arc_length(other, ends).reshape(-1, 2)
+    lo, hi = s.min(axis=1)[:, None], s.max(axis=1)[:, None]
+    a, b = other_pieces.cuts[None, :-1], other_pieces.cuts[None, 1:]
+    return np.minimum(hi, b) - np.maximum(lo, a) > 1e-6
 
 
 def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
@@ -276,15 +270,15 @@ def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
             refs.append(pl.polygon_reference(pts))
             types.append(sign.sign_type)
             continue
-        for piece in pl.split_polyline(pts, cfg.lane_split_m):
-            shapes.append(pl.resample_polyline(piece, cfg.sign_points))
-            refs.append(pl.polyline_reference(piece))
-            types.append(sign.sign_type)
+        pieces = pl.split_and_resample(pts, cfg.lane_split_m, cfg.sign_points)
+        shapes.extend(pieces.points)
+        refs.extend(pieces.reference)
+        types.extend([sign.sign_type] * len(pieces.reference))
     n = len(shapes)
     ref = np.array(refs).reshape(n, 3)
-    points = np.array([geometry.to_local(s, r) for s, r in zip(shapes, ref, strict=True)])
+    points = geometry.to_local(np.array(shapes).reshape(n, cfg.sign_points, 2), ref[:, None])
     return {
-        "points": points.reshape(n, cfg.sign_points, 2),
+        "points": points,
         "type": np.array(types, np.int32).reshape(n),
         "ref": ref,
     }

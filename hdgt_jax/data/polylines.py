@@ -6,6 +6,8 @@ vertices, implicitly closed (the first vertex is not repeated).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 
@@ -39,32 +41,43 @@ def resample_polygon(points: np.ndarray, num: int) -> np.ndarray:
     return interpolate_at(closed, np.linspace(0.0, total, num, endpoint=False))
 
 
-def split_polyline(points: np.ndarray, max_length: float) -> list[np.ndarray]:
-    """Cuts a polyline into ``ceil(length / max_length)`` pieces of equal arc length.
+@dataclasses.dataclass(frozen=True)
+class Pieces:
+    """A polyline cut into ``n = ceil(length / max_length)`` pieces of equal arc length
+    (consecutive pieces share their cut point), each resampled and referenced in one
+    interpolation over the whole polyline.
 
-    Each piece keeps the original points that fall inside it plus the interpolated cut points,
-    so consecutive pieces share their cut point and every piece is at most ``max_length`` long.
+    Attributes:
+      cuts: [n + 1] arc lengths of the cut points (0 ... total).
+      points: [n, num, D] each piece resampled at ``num`` points equally spaced in arc length.
+      first, last: [n, D] each piece's end points.
+      reference: [n, 3] each piece's reference pose (x, y, theta): its arc-length middle
+        point and the direction from its first to its last point (2-D polylines only).
     """
-    cum = arc_length(points)
-    total = cum[-1]
-    num = max(1, int(np.ceil(total / max_length - 1e-9)))
-    if num == 1:
-        return [points]
-    cuts = np.linspace(0.0, total, num + 1)
-    pieces = []
-    for start, end in zip(cuts[:-1], cuts[1:], strict=True):
-        inner = (cum > start) & (cum < end)
-        ends = interpolate_at(points, np.array([start, end]))
-        pieces.append(np.concatenate([ends[:1], points[inner], ends[1:]], axis=0))
-    return pieces
+
+    cuts: np.ndarray
+    points: np.ndarray
+    first: np.ndarray
+    last: np.ndarray
+    reference: np.ndarray
 
 
-def polyline_reference(points: np.ndarray) -> np.ndarray:
-    """Reference pose (x, y, theta) of a polyline: its arc-length middle point and the
-    direction from its first to its last point."""
-    mid = interpolate_at(points, np.array([arc_length(points)[-1] / 2]))[0]
-    d = points[-1] - points[0]
-    return np.array([mid[0], mid[1], np.arctan2(d[1], d[0])])
+def split_and_resample(points: np.ndarray, max_length: float, num: int) -> Pieces:
+    """Cuts a polyline into pieces of at most ``max_length`` and resamples and references
+    each at once: a piece is a sub-polyline, so its arc length is the parent's, shifted, and
+    one interpolation over the whole polyline gives every sample."""
+    total = arc_length(points)[-1]
+    n = max(1, int(np.ceil(total / max_length - 1e-9)))
+    cuts = np.linspace(0.0, total, n + 1)
+    a, b = cuts[:-1], cuts[1:]
+    along = a[:, None] + (b - a)[:, None] * np.linspace(0.0, 1.0, num)[None]
+    s = np.concatenate([along.ravel(), (a + b) / 2, a, b])
+    at = interpolate_at(points, s)
+    samples = at[: n * num].reshape(n, num, -1)
+    mid, first, last = (at[n * num + k * n : n * num + (k + 1) * n] for k in range(3))
+    d = last - first
+    reference = np.stack([mid[:, 0], mid[:, 1], np.arctan2(d[:, 1], d[:, 0])], axis=-1)
+    return Pieces(cuts, samples, first, last, reference)
 
 
 def polygon_reference(points: np.ndarray) -> np.ndarray:
