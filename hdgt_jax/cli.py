@@ -26,3 +26,24 @@ def one_line_errors(verbose: bool) -> Iterator[None]:
             f"error: {e or type(e).__name__} (--verbosity=1 shows the traceback)", file=sys.stderr
         )
         sys.exit(1)
+
+
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's flag parser (``app.run(main, flags_parser=cli.parse_flags)``), with an unknown
+    ``--config.a.b`` field reported in one line instead of ml_collections' traceback (absl
+    already reports bad flag values in one line)."""
+    from absl import app
+
+    try:
+        return app.parse_flags_with_usage(argv)
+    except (AttributeError, KeyError) as e:
+        if any(a.startswith("--verbosity") and not a.endswith("=0") for a in argv):
+            raise
+        overrides = [a.split("=", 1)[0] for a in argv[1:] if a.startswith("--config.")]
+        print(
+            f"error: the config has no field {str(e).strip(chr(34))} (overrides given: "
+            f"{', '.join(overrides) or 'none'}); configs/default.py lists every field "
+            "(--verbosity=1 shows the traceback)",
+            file=sys.stderr,
+        )
+        sys.exit(1)

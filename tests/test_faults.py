@@ -255,6 +255,12 @@ def test_expected_errors_are_one_line_without_a_traceback(tmp_path):
         text=True,
     )
     assert verbose.returncode != 0 and "Traceback" in verbose.stderr
+    unknown = subprocess.run(
+        [*args, "--config.train.no_such_field=1"], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert unknown.returncode == 1
+    (line,) = unknown.stderr.strip().splitlines()
+    assert line.startswith("error: the config has no field 'no_such_field'"), unknown.stderr
     empty = subprocess.run(
         [sys.executable, "train.py", "--workdir="],
         cwd=REPO,
