@@ -71,7 +71,7 @@ from hdgt_jax.types import (
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURES = os.path.join(os.path.dirname(REPO), "shared", "fixtures")
 
-# W: real counts per scene (issue 8's table, from the authors' graph builder).
+# W: real counts per scene, as the authors' graph builder produces them.
 W_AGENTS = {AgentType.VEHICLE: 48, AgentType.PEDESTRIAN: 10, AgentType.CYCLIST: 6}
 W_TARGETS = 8
 W_HISTORY, W_FUTURE = 11, 80
