@@ -14,7 +14,6 @@ import contextlib
 import dataclasses
 import math
 import os
-import re
 import signal
 import threading
 import time
@@ -331,7 +330,7 @@ class _Loop:
         for i in range(num):
             scene = jax.tree.map(lambda x, i=i: x[i], host)
             scene_id = self.val_split.scene_ids[i]
-            path = os.path.join(self.workdir, "plots", f"pred_{step}_{_safe(scene_id)}.png")
+            path = os.path.join(self.workdir, "plots", f"pred_{step}_{viz.file_name(scene_id)}.png")
             viz.save_graph_plot(
                 path,
                 scene,
@@ -417,7 +416,3 @@ class _Window:
         overall = evaluation.finalize(self.acc)["overall"]
         out.update({k: overall[k] for k in ("minADE", "minFDE", "MR")})
         return out
-
-
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)

@@ -24,7 +24,6 @@ import argparse
 import itertools
 import json
 import os
-import re
 import sys
 from collections.abc import Iterable, Iterator, Sequence
 
@@ -88,9 +87,7 @@ def run(args: argparse.Namespace) -> None:
         if prediction.truncated:
             truncated.append(prediction.scene_id)
         if args.plot and graph is not None:
-            save_plot(
-                os.path.join(args.plot, _safe(prediction.scene_id) + ".png"), prediction, graph
-            )
+            save_plot(args.plot, prediction, graph)
     table = _concat(columns, predictor.num_future)
     metadata = {
         "dt": predictor.dt,
@@ -229,13 +226,14 @@ def write_table(path: str, columns: dict[str, np.ndarray], metadata: dict) -> No
         pcsv.write_csv(table, path, pcsv.WriteOptions(quoting_style="needed"))
 
 
-def save_plot(path: str, prediction, graph) -> None:
-    """One scene: map, histories, the K modes of every target (shaded and labelled by
-    probability)."""
+def save_plot(directory: str, prediction, graph) -> str:
+    """``directory/<scene id>.png``: map, histories, the K modes of every target (shaded
+    and labelled by probability). Returns the path."""
     import matplotlib.pyplot as plt
 
     from hdgt_jax import viz
 
+    path = os.path.join(directory, viz.file_name(prediction.scene_id) + ".png")
     slots = np.flatnonzero(graph.agent_is_target)
     a = graph.agent_mask.shape[0]
     origin = np.asarray(graph.scene_origin, np.float64)
@@ -257,10 +255,7 @@ def save_plot(path: str, prediction, graph) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+    return path
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -88,3 +90,8 @@ def save_graph_plot(path, graph: SceneGraph, **kwargs) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def file_name(name: str) -> str:
+    """``name`` (e.g. a scene id) with every character a file name should not hold as "_"."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)

@@ -43,15 +43,15 @@ def env(subprocess_env) -> dict[str, str]:
 
 
 def _start(workdir: Path, env: dict[str, str], log: Path, *extra: str) -> subprocess.Popen:
-    out = open(log, "w")  # noqa: SIM115 - closed when the process is reaped
-    return subprocess.Popen(
-        [sys.executable, "train.py", f"--workdir={workdir}", *FLAGS, *extra],
-        cwd=REPO,
-        env=env,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    with open(log, "w") as out:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(
+            [sys.executable, "train.py", f"--workdir={workdir}", *FLAGS, *extra],
+            cwd=REPO,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
 
 
 def _finish(proc: subprocess.Popen, log: Path, timeout: float = 600) -> tuple[int, str]:
