@@ -406,6 +406,11 @@ def _validate_ego(scene: Scene) -> None:
         )
 
 
+def num_distinct_points(points: np.ndarray) -> int:
+    """Distinct points of a polyline / polygon ``[P, 2]`` (to 1e-9 m)."""
+    return len(np.unique(np.round(np.asarray(points, np.float64), 9), axis=0))
+
+
 def _validate_polyline(scene: Scene, field: str, points: np.ndarray) -> None:
     _check_kind(scene, field, points, "f", "float")
     points = np.asarray(points)
@@ -470,8 +475,7 @@ def _validate_signs(scene: Scene) -> None:
         if int(sign.sign_type) not in sign_types:
             _fail(scene, f"signs[{sign.id}].sign_type", f"unknown sign type id {sign.sign_type}")
         _validate_polyline(scene, f"signs[{sign.id}].points", sign.points)
-        distinct = len(np.unique(np.round(np.asarray(sign.points, np.float64), 9), axis=0))
-        if sign.is_polygon and distinct < 3:
+        if sign.is_polygon and (distinct := num_distinct_points(sign.points)) < 3:
             _fail(
                 scene,
                 f"signs[{sign.id}].points",

@@ -20,7 +20,7 @@ import dataclasses
 
 import numpy as np
 
-from hdgt_jax.types import Scene
+from hdgt_jax.types import Scene, num_distinct_points
 
 _RELATIONS = ("left", "right", "prev", "next")
 
@@ -47,7 +47,9 @@ def repair_scene(scene: Scene) -> Scene:
             if kept != tuple(ids):
                 changes[rel] = kept
         lanes.append(dataclasses.replace(lane, **changes) if changes else lane)
-    signs = tuple(s for s in scene.signs if not (s.is_polygon and num_distinct(s.points) < 3))
+    signs = tuple(
+        s for s in scene.signs if not (s.is_polygon and num_distinct_points(s.points) < 3)
+    )
     count("degenerate_polygon", len(scene.signs) - len(signs))
     agents = scene.agents
     sizes = {}
@@ -77,8 +79,3 @@ def is_zero_length(points: np.ndarray) -> bool:
     """Whether a polyline has no length (every point the same)."""
     points = np.asarray(points, np.float64)
     return bool(np.all(np.abs(points - points[:1]) <= 1e-9))
-
-
-def num_distinct(points: np.ndarray) -> int:
-    """Distinct points of a polyline / polygon (to 1e-9 m)."""
-    return len(np.unique(np.round(np.asarray(points, np.float64), 9), axis=0))
