@@ -30,6 +30,7 @@ from hdgt_jax import experiment, run_config
 from hdgt_jax.data import pipeline
 from hdgt_jax.logging_utils import read_metrics
 from hdgt_jax.workdir_lock import LOCK_FILE, WorkdirInUseError, WorkdirLock
+from tests.conftest import run_script
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 8  # configs/tiny.py
@@ -240,33 +241,17 @@ def test_config_errors_come_before_anything_is_written(tmp_path):
 
 def test_expected_errors_are_one_line_without_a_traceback(tmp_path):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    args = [sys.executable, "train.py", f"--workdir={tmp_path / 'run'}", "--config=configs/tiny.py"]
-    bad = subprocess.run(
-        [*args, "--config.train.batch_size=0"], cwd=REPO, env=env, capture_output=True, text=True
-    )
+    args = (f"--workdir={tmp_path / 'run'}", "--config=configs/tiny.py")
+    bad = run_script("train.py", *args, "--config.train.batch_size=0", env=env)
     assert bad.returncode == 1
     (line,) = bad.stderr.strip().splitlines()
     assert line.startswith("error: train.batch_size=0 must be a positive multiple"), bad.stderr
-    verbose = subprocess.run(
-        [*args, "--config.train.batch_size=0", "--verbosity=1"],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-    )
+    verbose = run_script("train.py", *args, "--config.train.batch_size=0", "--verbosity=1", env=env)
     assert verbose.returncode != 0 and "Traceback" in verbose.stderr
-    unknown = subprocess.run(
-        [*args, "--config.train.no_such_field=1"], cwd=REPO, env=env, capture_output=True, text=True
-    )
+    unknown = run_script("train.py", *args, "--config.train.no_such_field=1", env=env)
     assert unknown.returncode == 1
     (line,) = unknown.stderr.strip().splitlines()
     assert line.startswith("error: the config has no field 'no_such_field'"), unknown.stderr
-    empty = subprocess.run(
-        [sys.executable, "train.py", "--workdir="],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-    )
+    empty = run_script("train.py", "--workdir=", env=env)
     assert empty.returncode == 1 and "error: --workdir is empty" in empty.stderr
     assert not (tmp_path / "run").exists()
