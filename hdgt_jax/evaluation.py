@@ -241,6 +241,7 @@ def evaluate(
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
+    run_config.validate_config(config)  # before the cache is written
     run_config.check_eval_config(workdir, config)
     ckpts = Checkpoints(
         os.path.join(workdir, "checkpoints"),
@@ -250,7 +251,6 @@ def evaluate(
     ckpts.resolve(checkpoint)  # before the data are read
     source, cached = run_config.load_split(config, workdir, split, progress=progress)
     mesh = pipeline.make_mesh()
-    run_config.validate_config(config)
     model = run_config.make_model(config.model, source.num_future)
     sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
     state, step = run_config.restore_state(ckpts, config, model, sample, mesh, checkpoint)
