@@ -9,6 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hdgt_jax.model import batching
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Batch, Prediction
 
@@ -26,7 +27,7 @@ def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
     """
 
     def predict(params, batch: Batch) -> Prediction:
-        traj, logits = jax.vmap(lambda graph: model.apply({"params": params}, graph))(batch)
+        traj, logits = batching.apply_batch(model.apply, params, batch)
         probs = jax.nn.softmax(logits, axis=-1)  # [B, A, K]
         order = jnp.argsort(-probs, axis=-1, stable=True)
         probs = jnp.take_along_axis(probs, order, axis=-1)

@@ -1,10 +1,10 @@
 """Optimizer, train state, and the jitted train and eval steps.
 
 ``train_step(state, batch, rng)`` is one XLA program: agent-drop augmentation, the forward
-pass of the per-scene model ``jax.vmap``-ed over the batch, the winner-take-all loss, its
-gradient, gradient clipping + AdamW, and the metric accumulators. The state is donated and
-the step's key is ``fold_in(rng, state.step)``, so a run is reproducible from one key and
-resumable from a checkpointed state.
+pass of the per-scene model on the batch's disjoint union (``batching.apply_batch``), the
+winner-take-all loss, its gradient, gradient clipping + AdamW, and the metric accumulators.
+The state is donated and the step's key is ``fold_in(rng, state.step)``, so a run is
+reproducible from one key and resumable from a checkpointed state.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import optax
 from flax.training import train_state
 
 from hdgt_jax import losses, metrics
+from hdgt_jax.model import batching
 from hdgt_jax.types import Batch, EdgeType, SceneGraph
 
 TrainState = train_state.TrainState
@@ -143,7 +144,7 @@ def _learning_rate(opt_state: optax.OptState) -> chex.Array | None:
 
 def _forward(apply_fn: Callable, params, batch: Batch) -> tuple[chex.Array, chex.Array]:
     """Per-scene model over the batch: traj [B, A, K, F, 2], logits [B, A, K]."""
-    return jax.vmap(lambda graph: apply_fn({"params": params}, graph))(batch)
+    return batching.apply_batch(apply_fn, params, batch)
 
 
 def _accumulate(traj, logits, batch: Batch, miss_threshold_m: float) -> metrics.Accumulators:

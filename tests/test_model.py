@@ -20,6 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdgt_jax.losses import winner_take_all_loss
+from hdgt_jax.model import batching
 from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
@@ -347,3 +348,29 @@ def test_fixed_frame_centres_the_scene_on_the_ego_agent():
     assert not np.allclose(fixed, run("fixed_frame", no_ego)[0], atol=1e-4)
     np.testing.assert_array_equal(run("fixed_frame", on_target)[0], run("fixed_frame", no_ego)[0])
     np.testing.assert_array_equal(run("default", graph)[0], run("default", no_ego)[0])
+
+
+@pytest.mark.parametrize("switch", ["default", "fixed_frame"])
+def test_a_batch_run_as_one_union_graph_equals_every_scene_run_alone(switch):
+    """``batching.apply_batch`` (the batch as one disjoint graph) gives each scene's own
+    outputs: no edge crosses scenes, and the fixed frame's origin is per scene (scene 12 has
+    an ego vehicle as origin, the others their first target)."""
+    model, params = model_and_params(switch)
+    graphs = [gf.random_graph(s, SIZES) for s in (12, 3, 5)]
+    graphs[1] = graphs[1].replace(agent_is_ego=np.zeros_like(graphs[1].agent_is_ego))
+    batch = collate(graphs)
+    union = batching.union(batch)
+    assert union.agent_mask.shape == (3 * SIZES.max_agents,)
+    lane2agent = union.edges["lane2agent"]
+    scene_of_dst = np.repeat(np.arange(3), SIZES.max_agents)
+    src_scene = np.asarray(lane2agent.src) // SIZES.count("lane")[1]
+    assert np.all(
+        src_scene[lane2agent.mask]
+        == np.broadcast_to(scene_of_dst[:, None], src_scene.shape)[lane2agent.mask]
+    )
+    apply = jax.jit(functools.partial(batching.apply_batch, model.apply))
+    traj, logits = apply(params["params"], batch)
+    for b, graph in enumerate(graphs):
+        want_traj, want_logits = run(switch, graph)
+        assert_close(np.asarray(traj[b]), want_traj, 1e-5)
+        assert_close(np.asarray(logits[b]), want_logits, 1e-5)

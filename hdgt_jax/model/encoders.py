@@ -23,7 +23,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax.model.layers import MLP
+from hdgt_jax.model.layers import MLP, Dense
 from hdgt_jax.types import LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
@@ -112,10 +112,10 @@ class PointNet(nn.Module):
     @nn.compact
     def __call__(self, feats: chex.Array) -> chex.Array:
         """feats: [N, P, C] -> [N, hidden]."""
-        h = nn.relu(nn.LayerNorm(name="norm_0")(nn.Dense(self.hidden // 2, name="dense_0")(feats)))
+        h = nn.relu(nn.LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
         pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
         h = jnp.concatenate([h, pooled], axis=-1)
-        h = nn.relu(nn.LayerNorm(name="norm_1")(nn.Dense(self.hidden, name="dense_1")(h)))
+        h = nn.relu(nn.LayerNorm(name="norm_1")(Dense(self.hidden, name="dense_1")(h)))
         return jnp.max(h, axis=1)
 
 
@@ -170,9 +170,9 @@ class ViewShift(nn.Module):
     hidden: int
 
     def setup(self):
-        self.node_in = nn.Dense(self.hidden, use_bias=False)
-        self.pose_in = nn.Dense(self.hidden)
-        self.out = nn.Dense(self.hidden)
+        self.node_in = Dense(self.hidden, use_bias=False)
+        self.pose_in = Dense(self.hidden)
+        self.out = Dense(self.hidden)
 
     def project(self, u0: chex.Array) -> chex.Array:
         """u0: [N_src, H] -> source part of the first layer [N_src, H]."""

@@ -1,7 +1,8 @@
 """HDGT: encoders -> ViewShift -> ``num_layers`` HDGT layers -> per-type heads, for one scene.
 
-The module reads one ``SceneGraph`` without a batch axis; batches are handled by
-``jax.vmap`` over the module's apply. Parameter tree: ``agent_encoder``, ``lane_encoder``,
+The module reads one ``SceneGraph`` without a batch axis: one scene, or a batch merged into
+one disjoint graph (``batching.union``, run by ``batching.apply_batch``), so that every
+matmul has one row axis. Parameter tree: ``agent_encoder``, ``lane_encoder``,
 ``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layer_0`` .. ``layer_{L-1}`` (each
 holding only the updates that can reach the heads, ``HDGT.plans``: the last layer updates
 agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set per ``AgentType``).
@@ -72,23 +73,45 @@ def apply_pose(xy: chex.Array, pose: chex.Array) -> chex.Array:
     return _rotate(xy, pose) + pose[..., :2]
 
 
-def fixed_frame_origin(graph: SceneGraph) -> chex.Array:
+def fixed_frame_origin(graph: SceneGraph, num_scenes: int = 1) -> chex.Array:
     """The row of the fixed-frame ablation's origin agent: the ego (autonomous) vehicle, as
-    in the paper (Sec. 4.5), where the dataset names it; else the scene's first target."""
-    ego = graph.agent_is_ego & graph.agent_mask
-    return jnp.where(ego.any(), jnp.argmax(ego), jnp.argmax(graph.agent_is_target))
+    in the paper (Sec. 4.5), where the dataset names it; else the scene's first target.
+
+    For a union of ``num_scenes`` scenes (``batching.union``): int [num_scenes], one row per
+    scene (rows of the union); for one scene: a scalar.
+    """
+    if num_scenes == 1:
+        ego = graph.agent_is_ego & graph.agent_mask
+        return jnp.where(ego.any(), jnp.argmax(ego), jnp.argmax(graph.agent_is_target))
+    per_scene = graph.agent_mask.shape[0] // num_scenes
+    ego = (graph.agent_is_ego & graph.agent_mask).reshape(num_scenes, per_scene)
+    target = graph.agent_is_target.reshape(num_scenes, per_scene)
+    row = jnp.where(ego.any(axis=1), jnp.argmax(ego, axis=1), jnp.argmax(target, axis=1))
+    return row + per_scene * jnp.arange(num_scenes)
 
 
-def _fixed_frame_inputs(graph: SceneGraph) -> tuple[chex.Array, chex.Array, chex.Array]:
+def _origin_refs(graph: SceneGraph, num_scenes: int, num_nodes: int) -> chex.Array:
+    """The origin agent's reference pose for each of ``num_nodes`` nodes of one node type
+    (scene s owns rows [s * n, (s + 1) * n) of the union): [num_nodes, 3] (or [3])."""
+    ref = graph.agent_ref[fixed_frame_origin(graph, num_scenes)]
+    return ref if num_scenes == 1 else jnp.repeat(ref, num_nodes // num_scenes, axis=0)
+
+
+def _fixed_frame_inputs(
+    graph: SceneGraph, num_scenes: int
+) -> tuple[chex.Array, chex.Array, chex.Array]:
     """History, lane points and sign points re-expressed in the origin agent's frame."""
-    ref = graph.agent_ref[fixed_frame_origin(graph)]
-    agent_pose = geometry.delta_pose(graph.agent_ref, ref)[:, None]
+
+    def pose(node_ref: chex.Array) -> chex.Array:
+        return geometry.delta_pose(node_ref, _origin_refs(graph, num_scenes, len(node_ref)))
+
+    agent_pose = pose(graph.agent_ref)[:, None]
     hist = graph.agent_hist
     hist = hist.at[..., _XY].set(apply_pose(hist[..., _XY], agent_pose))
     hist = hist.at[..., _VEL].set(_rotate(hist[..., _VEL], agent_pose))
     hist = hist.at[..., _HEADING].set(_rotate(hist[..., _HEADING], agent_pose))
-    lanes = apply_pose(graph.lane_points, geometry.delta_pose(graph.lane_ref, ref)[:, None])
-    signs = apply_pose(graph.sign_points, geometry.delta_pose(graph.sign_ref, ref)[:, None])
+    lanes = apply_pose(graph.lane_points, pose(graph.lane_ref)[:, None])
+    signs = apply_pose(graph.sign_points, pose(graph.sign_ref)[:, None])
     return hist, lanes, signs
 
 
@@ -203,11 +226,14 @@ class HDGT(nn.Module):
         warnings.warn(message + ".", UserWarning, stacklevel=1)
 
     @nn.compact
-    def __call__(self, graph: SceneGraph) -> tuple[chex.Array, chex.Array]:
-        """Predicts every agent slot of one scene.
+    def __call__(self, graph: SceneGraph, num_scenes: int = 1) -> tuple[chex.Array, chex.Array]:
+        """Predicts every agent slot of one scene, or of a union of scenes.
 
         Args:
-          graph: one ``SceneGraph`` without a batch axis (vmap the apply over a ``Batch``).
+          graph: one ``SceneGraph`` without a batch axis, or the union of ``num_scenes``
+            scenes (``batching.union``; ``batching.apply_batch`` runs a ``Batch``).
+          num_scenes: how many scenes ``graph`` holds (only the fixed-frame ablation, whose
+            frame is per scene, reads it).
 
         Returns:
           traj: float32 [A, K, F, 2] positions in each agent's own frame, metres.
@@ -217,7 +243,7 @@ class HDGT(nn.Module):
         if graph.agent_mask.ndim != 1:
             raise ValueError(
                 f"HDGT expects one scene, got agent_mask of shape {graph.agent_mask.shape}: "
-                "jax.vmap the model over the batch axis"
+                "run a batch with batching.apply_batch (or jax.vmap the apply)"
             )
         graph = jax.tree.map(jnp.asarray, graph)
         fixed = self.frame == "fixed"
@@ -227,7 +253,7 @@ class HDGT(nn.Module):
         first = initial_edges(plans)
 
         if fixed:
-            hist, lane_points, sign_points = _fixed_frame_inputs(graph)
+            hist, lane_points, sign_points = _fixed_frame_inputs(graph, num_scenes)
         else:
             hist, lane_points, sign_points = graph.agent_hist, graph.lane_points, graph.sign_points
         nodes = {
@@ -270,7 +296,7 @@ class HDGT(nn.Module):
             self.hidden, self.num_modes, self.num_future, head_types, name="heads"
         )(agent, graph.agent_type)
         if fixed:
-            ref = graph.agent_ref[fixed_frame_origin(graph)]
+            ref = _origin_refs(graph, num_scenes, graph.agent_ref.shape[0])
             traj = apply_pose(traj, geometry.delta_pose(ref, graph.agent_ref)[:, None, None])
         return traj, logits
 

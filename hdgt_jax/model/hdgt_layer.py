@@ -46,7 +46,7 @@ import flax.linen as nn
 import flax.struct
 import jax.numpy as jnp
 
-from hdgt_jax.model.layers import MLP
+from hdgt_jax.model.layers import MLP, Dense
 from hdgt_jax.ops.segment import (
     masked_segment_softmax,
     masked_segment_sum,
@@ -234,15 +234,15 @@ class RelationBlock(nn.Module):
         self.edge_norm = nn.LayerNorm()
         # Everything that reads the edge feature in one matmul: key and value (attention) or
         # the message MLP's first layer (gcn), then the edge MLP's first layer.
-        self.edge_in = nn.Dense((2 * h if attention else w) + (w if self.update_edges else 0))
+        self.edge_in = Dense((2 * h if attention else w) + (w if self.update_edges else 0))
         if attention:
-            self.query = nn.Dense(h, use_bias=False)
+            self.query = Dense(h, use_bias=False)
         else:
-            self.message_out = nn.Dense(h)
+            self.message_out = Dense(h)
         if self.update_edges:
-            self.node_in = nn.Dense(w, use_bias=False)
-            self.pose_in = nn.Dense(w, use_bias=False)
-            self.edge_out = nn.Dense(h)
+            self.node_in = Dense(w, use_bias=False)
+            self.pose_in = Dense(w, use_bias=False)
+            self.edge_out = Dense(h)
 
     def project_source(self, u_norm: chex.Array) -> chex.Array:
         """Source-node part of the edge MLP's first layer, per node: [N_src, H] -> [N_src, W]."""
@@ -270,7 +270,9 @@ class RelationBlock(nn.Module):
             q = self.query(v_norm).reshape(n, self.num_heads, d)
             key = fused[..., :h].reshape(n, k, self.num_heads, d)
             val = fused[..., h : 2 * h].reshape(n, k, self.num_heads, d)
-            scores = jnp.einsum("nhd,nkhd->nkh", q, key) / math.sqrt(d)
+            # Elementwise product and sum over d (no batched-matmul transposes, see
+            # ``masked_segment_weighted_sum``).
+            scores = jnp.sum(q[:, None] * key, axis=-1) / math.sqrt(d)
             weights = masked_segment_softmax(scores, inputs.mask)
             agg = masked_segment_weighted_sum(weights, val, inputs.mask).reshape(n, h)
             rest = fused[..., 2 * h :]

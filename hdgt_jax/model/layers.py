@@ -12,6 +12,22 @@ import flax.linen as nn
 import jax.numpy as jnp
 
 
+class Dense(nn.Dense):
+    """``nn.Dense`` over the last axis, computed as one 2-D matmul: leading axes are merged
+    into rows first (a free reshape). Same parameters as ``nn.Dense``.
+
+    XLA's CPU backend turns the weight gradient of a dot over several leading axes into a
+    physical transpose of the input (several contracting dimensions); on edge tensors
+    [N_dst, K, W] those transposes cost more than the matmuls themselves
+    (``benchmarks/NOTES.md``). With one row axis the gradient is a plain matmul.
+    """
+
+    def __call__(self, inputs: chex.Array) -> chex.Array:
+        lead = inputs.shape[:-1]
+        out = super().__call__(inputs.reshape(-1, inputs.shape[-1]))
+        return out.reshape(*lead, self.features)
+
+
 class MLP(nn.Module):
     """Dense layers with ReLU between them (none after the last).
 
@@ -24,7 +40,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: chex.Array) -> chex.Array:
         for i, width in enumerate(self.features):
-            x = nn.Dense(width, name=f"dense_{i}")(x)
+            x = Dense(width, name=f"dense_{i}")(x)
             if i < len(self.features) - 1:
                 x = nn.relu(x)
         return x

@@ -73,4 +73,6 @@ def masked_segment_weighted_sum(
     chex.assert_shape(weights, values.shape[:3])
     chex.assert_shape(mask, values.shape[:2])
     values = jnp.where(mask[:, :, None, None], values, 0.0)
-    return jnp.einsum("nkh,nkhd->nhd", weights, values)
+    # A broadcast product and a sum over K, not an einsum: as a batched matmul ([N, heads]
+    # batches of K x D) XLA would first transpose the values to put the batch axes first.
+    return jnp.sum(weights[..., None] * values, axis=1)
