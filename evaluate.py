@@ -1,8 +1,11 @@
 r"""Evaluates a trained run: ``python evaluate.py --workdir DIR [--checkpoint latest|best|STEP]
-[--split val] [--config configs/X.py] [--submission OUT]``.
+[--split val] [--config configs/X.py] [--submission OUT] [--baseline constant_velocity|mlp]``.
 
 Without ``--config`` the configuration saved in ``DIR/config.json`` is used. Prints a metrics
 table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (predictions).
+``--baseline constant_velocity`` scores the constant-velocity baseline (K = 1, no checkpoint)
+on the same split and targets; ``--baseline mlp`` a run of ``configs/mlp_baseline.py``; both
+write ``DIR/eval/<split>_baseline_<name>.json`` / ``.npz`` with the same keys.
 """
 
 from absl import app, flags
@@ -22,6 +25,13 @@ _SUBMISSION = flags.DEFINE_string(
     "Also write the benchmark's submission here (INTERACTION: a directory of CSVs; "
     "Argoverse 2: a .parquet file); usually with --split test.",
 )
+_BASELINE = flags.DEFINE_enum(
+    "baseline",
+    "",
+    ["", *evaluation.BASELINES],
+    "Score a baseline instead of the run's model: constant_velocity (no checkpoint needed) or "
+    "mlp (the run must be a configs/mlp_baseline.py run).",
+)
 _CONFIG = config_flags.DEFINE_config_file(
     "config", None, "Configuration file (default: the run's config.json).", lock_config=True
 )
@@ -33,6 +43,10 @@ def main(argv):
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
     with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
         run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
+        if _BASELINE.value == "constant_velocity" and flags.FLAGS["checkpoint"].present:
+            raise ValueError(
+                "--checkpoint: the constant_velocity baseline reads no checkpoint; drop the flag"
+            )
         config = _CONFIG.value
         if config is None:
             config = run_config.load_run_config(run_config.check_workdir(_WORKDIR.value))
@@ -42,6 +56,7 @@ def main(argv):
             checkpoint=_CHECKPOINT.value,
             split=_SPLIT.value,
             submission=_SUBMISSION.value,
+            baseline=_BASELINE.value,
         )
 
 

@@ -5,7 +5,9 @@
 batch it hands the host batch and prediction to ``target_rows`` (numpy, the dataset's global
 frame) and accumulates the benchmark metrics (``hdgt_jax.benchmark_metrics``) next to the
 generic ones. The training loop (``experiment.py``) uses ``evaluate_metrics`` and the
-constant-velocity baseline.
+constant-velocity baseline. Baselines (``BASELINES``) go through the same loop: the
+constant-velocity model ``ConstantVelocity`` (a parameter-free module with the model's call)
+and a trained run of the map-free MLP (``model/mlp_baseline.py``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -29,7 +32,10 @@ from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
 from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Batch, Prediction
+from hdgt_jax.types import Batch, Prediction, SceneGraph
+
+# ``evaluate(..., baseline=NAME)``: the constant-velocity model and the map-free MLP run.
+BASELINES: tuple[str, ...] = ("constant_velocity", "mlp")
 
 # The generic metrics of ``metrics.py`` and how they select over modes (written into every
 # evaluation JSON next to the benchmark's own rules).
@@ -192,28 +198,39 @@ def _device_batches(split, batch_size, mesh, *, desc, progress) -> Iterable[Batc
         yield from tqdm.tqdm(feed, total=num, desc=desc, leave=False, disable=not progress)
 
 
+class ConstantVelocity(nn.Module):
+    """The constant-velocity baseline as a parameter-free model with ``HDGT``'s call: every
+    agent keeps its last observed velocity (``apply`` with ``{"params": {}}``).
+
+    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``: one mode
+    (K = 1) with logit 0, i.e. probability 1.
+
+    Attributes:
+      dt: step length, s.
+    """
+
+    dt: float
+
+    def __call__(self, graph: SceneGraph, num_scenes: int = 1) -> tuple[jax.Array, jax.Array]:
+        """graph: one scene or a union of ``num_scenes`` scenes (rows are independent) ->
+        (traj [A, 1, F, 2] m, logits [A, 1])."""
+        del num_scenes
+        vel = graph.agent_hist[:, -1, 2:4]  # [A, 2] agent frame, m/s
+        num_future = graph.agent_future.shape[-2]
+        steps = jnp.arange(1, num_future + 1, dtype=vel.dtype) * self.dt
+        traj = steps[:, None] * vel[:, None, None, :]  # [A, 1, F, 2]
+        return traj, jnp.zeros(traj.shape[:2], vel.dtype)
+
+
 def constant_velocity_metrics(
     split: pipeline.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
 ) -> dict[str, Any]:
-    """The constant-velocity baseline: every target keeps its last observed velocity.
-
-    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``; it is
-    scored as a single mode with probability 1 by the same metric code as the model.
-    """
+    """Metrics of the constant-velocity baseline (``ConstantVelocity``) over a whole split,
+    scored by the same metric code as the model."""
+    eval_step = training.make_eval_step(ConstantVelocity(dt=float(dt)), miss_threshold_m)
     accumulated = None
     for batch in pipeline.eval_batches(split, batch_size):
-        vel = batch.agent_hist[..., -1, 2:4]  # [B, A, 2] agent frame, m/s
-        steps = np.arange(1, batch.agent_future.shape[-2] + 1) * dt
-        traj = steps[:, None] * vel[..., None, None, :]  # [B, A, 1, F, 2]
-        acc = metrics_lib.accumulate(
-            jnp.asarray(traj, jnp.float32),
-            jnp.zeros(traj.shape[:-2]),
-            batch.agent_future,
-            batch.agent_future_mask,
-            batch.agent_is_target,
-            batch.agent_type,
-            miss_threshold_m=miss_threshold_m,
-        )
+        acc = eval_step({}, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
     return finalize(accumulated)
 
@@ -226,8 +243,9 @@ def evaluate(
     split: str = "val",
     submission: str = "",
     progress: bool = True,
+    baseline: str = "",
 ) -> dict[str, Any]:
-    """Evaluates a checkpoint of the run in ``workdir`` on ``split``.
+    """Evaluates a checkpoint of the run in ``workdir`` on ``split``, or a baseline.
 
     Prints a metrics table (overall and per agent type) and, for a real dataset, its own
     benchmark metrics (``hdgt_jax.benchmark_metrics``); writes
@@ -237,30 +255,49 @@ def evaluate(
     global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
     submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet).
 
+    ``baseline`` (``BASELINES``) scores a baseline on the same split, cache and targets
+    instead, into ``<split>_baseline_<name>.json`` / ``.npz`` with the same keys plus
+    ``baseline``: "constant_velocity" (``ConstantVelocity``, K = 1; no checkpoint is read:
+    ``checkpoint`` and ``step`` are null) or "mlp" (the run's checkpoint ``checkpoint``,
+    which must be a run of the map-free MLP, ``configs/mlp_baseline.py``).
+
     Returns:
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
+    if baseline and baseline not in BASELINES:
+        raise ValueError(f"--baseline={baseline!r} is not a baseline; choose one of {BASELINES}")
     run_config.validate_config(config)  # before the cache is written
-    run_config.check_eval_config(workdir, config)
-    ckpts = Checkpoints(
-        os.path.join(workdir, "checkpoints"),
-        keep=config.train.keep_checkpoints,
-        best_metric=run_config.BEST_METRIC,
-    )
-    ckpts.resolve(checkpoint)  # before the data are read
+    if baseline == "mlp" and run_config.model_name(config.model) != "mlp":
+        raise ValueError(
+            f"--baseline=mlp: the run in {workdir!r} has model.name="
+            f"{run_config.model_name(config.model)!r}, not the MLP baseline; train one with "
+            "train.py --config configs/mlp_baseline.py"
+        )
+    restore = None
+    if baseline != "constant_velocity":
+        run_config.check_eval_config(workdir, config)
+        restore = Checkpoints(
+            os.path.join(workdir, "checkpoints"),
+            keep=config.train.keep_checkpoints,
+            best_metric=run_config.BEST_METRIC,
+        )
+        restore.resolve(checkpoint)  # before the data are read
     source, cached = run_config.load_split(config, workdir, split, progress=progress)
     mesh = pipeline.make_mesh()
-    model = run_config.make_model(config.model, source.num_future)
-    sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
-    state, step = run_config.restore_state(ckpts, config, model, sample, mesh, checkpoint)
-    ckpts.close()
-    params = state.params
+    if restore is None:
+        model, params, step, num_modes = ConstantVelocity(dt=float(source.dt)), {}, None, 1
+    else:
+        model = run_config.make_model(config.model, source.num_future)
+        sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
+        state, step = run_config.restore_state(restore, config, model, sample, mesh, checkpoint)
+        restore.close()
+        params, num_modes = state.params, int(config.model.num_modes)
 
     eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
     predict = make_predict_fn(model)
     bench = benchmark_module(config.data.dataset)
-    bench_kwargs = benchmark_kwargs(bench, config.model.num_modes) if bench else {}
+    bench_kwargs = benchmark_kwargs(bench, num_modes) if bench else {}
     bench_acc = bench.zeros() if bench else None
     batch_size = config.train.eval_batch_size
     accumulated, rows, targets = None, [], []
@@ -280,10 +317,12 @@ def evaluate(
         **result["overall"],
         **{k: v for k, v in result.items() if k != "overall"},
         "split": split,
-        "checkpoint": str(checkpoint),
-        "step": int(step),
+        "checkpoint": None if restore is None else str(checkpoint),
+        "step": None if step is None else int(step),
         "selection": dict(GENERIC_SELECTION),
     }
+    if baseline:
+        out["baseline"] = baseline
     if bench:
         out["benchmark"] = {
             "dataset": config.data.dataset,
@@ -291,14 +330,18 @@ def evaluate(
             "selection": dict(bench.SELECTION),
         }
     if jax.process_index() == 0:
-        print(format_table(result, title=f"{split} @ checkpoint {checkpoint} (step {step})"))
+        what = f"baseline {baseline}" if baseline else f"checkpoint {checkpoint}"
+        if step is not None:
+            what += f" (step {step})"
+        print(format_table(result, title=f"{split} @ {what}"))
         if bench:
             print(
                 format_benchmark(config.data.dataset, out["benchmark"]["metrics"], bench.HEADLINE)
             )
         eval_dir = os.path.join(workdir, "eval")
         os.makedirs(eval_dir, exist_ok=True)
-        stem = os.path.join(eval_dir, f"{split}_{checkpoint}")
+        name = f"baseline_{baseline}" if baseline else checkpoint
+        stem = os.path.join(eval_dir, f"{split}_{name}")
         with open(stem + ".json", "w") as f:
             json.dump(json_safe(out), f, indent=2, allow_nan=False)
         np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})

@@ -14,6 +14,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+import flax.linen as nn
 import jax
 import ml_collections
 
@@ -22,6 +23,7 @@ from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import pipeline
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.model.mlp_baseline import MLPBaseline
 from hdgt_jax.types import AgentType, Batch
 
 # Fields a resumed run may change: they decide neither the state's shapes nor the data a step
@@ -49,6 +51,8 @@ RESUMABLE_FIELDS = (
 )
 CONFIG_FILE = "config.json"
 BEST_METRIC = "minFDE"  # the validation metric that ranks the "best" checkpoint
+# ``model.name`` -> model class (configs/mlp_baseline.py selects "mlp").
+MODELS: Mapping[str, type[nn.Module]] = {"hdgt": HDGT, "mlp": MLPBaseline}
 
 
 # ----------------------------------------------------------------------------------------
@@ -84,8 +88,19 @@ def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: 
     )
 
 
-def make_model(model: ml_collections.ConfigDict, num_future: int) -> HDGT:
-    return HDGT(**model.to_dict(), num_future=num_future)
+def model_name(model: ml_collections.ConfigDict) -> str:
+    """``model.name`` of a model section; sections without one are HDGT's."""
+    return model.get("name", "hdgt")
+
+
+def make_model(model: ml_collections.ConfigDict, num_future: int) -> nn.Module:
+    """The model of a config's model section: ``name`` picks the class (``MODELS``; default
+    "hdgt"), every other field is a constructor argument."""
+    name = model_name(model)
+    fields = {k: v for k, v in model.to_dict().items() if k != "name"}
+    if name not in MODELS:
+        raise ValueError(f"model.name={name!r} is not a model; choose one of {tuple(MODELS)}")
+    return MODELS[name](**fields, num_future=num_future)
 
 
 def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
@@ -310,7 +325,7 @@ def schedule(config: ml_collections.ConfigDict, num_scenes: int) -> Schedule:
 def restore_state(
     ckpts: Checkpoints,
     config: ml_collections.ConfigDict,
-    model: HDGT,
+    model: nn.Module,
     sample: Batch,
     mesh: jax.sharding.Mesh,
     which: str | int,
