@@ -75,6 +75,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.heterogeneous = True
     config.model.merge_lane_edges = False
     config.model.aggregator = "attention"  # ablation: "gcn"
+    # "bfloat16": the feature matmuls take bfloat16 operands (float32 accumulation and
+    # parameters); several times faster on CPUs with bfloat16 matrix units (AMX) and GPUs.
+    config.model.matmul_dtype = "float32"
 
     # AdamW with linear warm-up, then linear decay to 0 (paper Sec. 4.1.3).
     config.optim = ml_collections.ConfigDict()

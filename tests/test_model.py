@@ -23,6 +23,7 @@ from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
 from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
+from hdgt_jax.model.layers import bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -374,3 +375,55 @@ def test_a_batch_run_as_one_union_graph_equals_every_scene_run_alone(switch):
         want_traj, want_logits = run(switch, graph)
         assert_close(np.asarray(traj[b]), want_traj, 1e-5)
         assert_close(np.asarray(logits[b]), want_logits, 1e-5)
+
+
+def test_bf16_matmul_and_its_gradients_match_float32_to_bfloat16_rounding():
+    x = jax.random.normal(jax.random.key(0), (300, 48))
+    kernel = jax.random.normal(jax.random.key(1), (48, 20)) / 7
+    weight = jax.random.normal(jax.random.key(2), (300, 20))
+
+    def loss(matmul):
+        return lambda x, k: jnp.sum(jnp.tanh(matmul(x, k)) * weight)
+
+    got = jax.jit(jax.value_and_grad(loss(bf16_matmul), argnums=(0, 1)))(x, kernel)
+    want = jax.value_and_grad(loss(jnp.dot), argnums=(0, 1))(x, kernel)
+    assert jax.jit(bf16_matmul)(x, kernel).dtype == jnp.float32
+    # bfloat16 keeps 8 significant bits: relative errors of a few 1e-3 per product.
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert_close(np.asarray(g), np.asarray(w), 2e-2)
+    # ... and not exactly float32: the operands really were rounded.
+    assert not np.allclose(np.asarray(got[1][1]), np.asarray(want[1][1]), rtol=1e-5, atol=0)
+
+
+def test_bfloat16_model_keeps_float32_parameters_and_stays_close_to_float32():
+    model32, variables = model_and_params("default")
+    model16 = HDGT(**{**BASE, "matmul_dtype": "bfloat16"})
+    graph = gf.random_graph(0, SIZES)
+    shapes = jax.eval_shape(model16.init, jax.random.key(0), graph)
+    assert jax.tree.map(lambda s: (s.shape, s.dtype), shapes) == jax.tree.map(
+        lambda x: (x.shape, x.dtype), variables
+    )
+    traj16, logits16 = jax.jit(model16.apply)(variables, graph)
+    traj32, logits32 = run("default", graph)
+    assert traj16.dtype == logits16.dtype == jnp.float32
+    real = np.asarray(graph.agent_mask)
+    assert_close(np.asarray(traj16)[real], traj32[real], 3e-2)
+    assert_close(np.asarray(logits16)[real], logits32[real], 3e-2)
+    assert not np.allclose(np.asarray(traj16)[real], traj32[real], rtol=1e-5, atol=0)
+
+    def loss(model):
+        def f(p, g):
+            traj, logits = model.apply(p, g)
+            return winner_take_all_loss(
+                traj, logits, g.agent_future, g.agent_future_mask, g.agent_is_target
+            )["loss"]
+
+        return jax.jit(jax.grad(f))
+
+    g16 = jax.tree.leaves(loss(model16)(variables, graph))
+    g32 = jax.tree.leaves(loss(model32)(variables, graph))
+    flat16 = np.concatenate([np.ravel(g) for g in g16])
+    flat32 = np.concatenate([np.ravel(g) for g in g32])
+    assert np.all(np.isfinite(flat16))
+    cosine = flat16 @ flat32 / (np.linalg.norm(flat16) * np.linalg.norm(flat32))
+    assert cosine > 0.99, cosine

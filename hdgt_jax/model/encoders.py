@@ -108,6 +108,7 @@ class PointNet(nn.Module):
     """Two simplified PointNet layers: per-point MLP, max-pool, concat back; final max-pool."""
 
     hidden: int
+    matmul_dtype: str = "float32"  # of the second layer (its inputs are normalised)
 
     @nn.compact
     def __call__(self, feats: chex.Array) -> chex.Array:
@@ -115,7 +116,8 @@ class PointNet(nn.Module):
         h = nn.relu(nn.LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
         pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
         h = jnp.concatenate([h, pooled], axis=-1)
-        h = nn.relu(nn.LayerNorm(name="norm_1")(Dense(self.hidden, name="dense_1")(h)))
+        dense_1 = Dense(self.hidden, matmul_dtype=self.matmul_dtype, name="dense_1")
+        h = nn.relu(nn.LayerNorm(name="norm_1")(dense_1(h)))
         return jnp.max(h, axis=1)
 
 
@@ -123,6 +125,7 @@ class LaneEncoder(nn.Module):
     """Lane pieces: PointNet geometry + lane-type embedding + light history + stop control."""
 
     hidden: int
+    matmul_dtype: str = "float32"  # of the PointNet's second layer
 
     @nn.compact
     def __call__(
@@ -134,7 +137,9 @@ class LaneEncoder(nn.Module):
     ) -> chex.Array:
         """points: [L, P, 2]; lane_type: int [L]; light: int [L, T]; stop: bool [L] -> [L, H]."""
         closed = jnp.zeros(points.shape[:1], bool)
-        geometry = PointNet(self.hidden, name="pointnet")(polyline_point_features(points, closed))
+        geometry = PointNet(self.hidden, self.matmul_dtype, name="pointnet")(
+            polyline_point_features(points, closed)
+        )
         type_emb = nn.Embed(NUM_LANE_TYPES, self.hidden // 4, name="type_embed")(lane_type)
         # One-hot states of every history step, flattened: the MLP sees when a light changed.
         light_feat = nn.one_hot(light, NUM_LIGHT_STATES).reshape(light.shape[0], -1)
@@ -148,12 +153,15 @@ class SignEncoder(nn.Module):
     """Signs (polylines and polygons): PointNet geometry + sign-type embedding."""
 
     hidden: int
+    matmul_dtype: str = "float32"  # of the PointNet's second layer
 
     @nn.compact
     def __call__(self, points: chex.Array, sign_type: chex.Array) -> chex.Array:
         """points: [S, Q, 2]; sign_type: int [S] -> [S, H]."""
         closed = jnp.asarray(_POLYGON_SIGN)[sign_type]
-        geometry = PointNet(self.hidden, name="pointnet")(polyline_point_features(points, closed))
+        geometry = PointNet(self.hidden, self.matmul_dtype, name="pointnet")(
+            polyline_point_features(points, closed)
+        )
         type_emb = nn.Embed(NUM_SIGN_TYPES, self.hidden // 4, name="type_embed")(sign_type)
         return MLP((self.hidden, self.hidden), name="mlp")(
             jnp.concatenate([geometry, type_emb], axis=-1)
@@ -168,11 +176,12 @@ class ViewShift(nn.Module):
     """
 
     hidden: int
+    matmul_dtype: str = "float32"  # of node_in and out (pose_in reads metres: float32)
 
     def setup(self):
-        self.node_in = Dense(self.hidden, use_bias=False)
+        self.node_in = Dense(self.hidden, use_bias=False, matmul_dtype=self.matmul_dtype)
         self.pose_in = Dense(self.hidden)
-        self.out = Dense(self.hidden)
+        self.out = Dense(self.hidden, matmul_dtype=self.matmul_dtype)
 
     def project(self, u0: chex.Array) -> chex.Array:
         """u0: [N_src, H] -> source part of the first layer [N_src, H]."""

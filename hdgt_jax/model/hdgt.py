@@ -50,6 +50,7 @@ from hdgt_jax.model.hdgt_layer import (
     unreachable_relations,
 )
 from hdgt_jax.model.heads import TypedHeads
+from hdgt_jax.model.layers import MATMUL_DTYPES
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import AGENT_FEATURES, AgentType, EdgeType, SceneGraph
 
@@ -161,6 +162,11 @@ class HDGT(nn.Module):
       allow_unreachable: build a model in which some relation cannot reach the heads (too
         few layers, e.g. for a depth ablation) with a warning; by default that is an error.
         Parameters that cannot get a gradient are never built either way.
+      matmul_dtype: "float32", or "bfloat16" for the matmuls that read features (edges,
+        node updates, ViewShift, the PointNets' second layer): bfloat16 operands, float32
+        accumulation, results and parameters (``layers.bf16_matmul``). Encoder inputs,
+        DeltaPoses, LayerNorms, softmaxes and the heads stay float32. Several times faster
+        on CPUs with bfloat16 matrix units and on GPUs; accuracy in the README.
     """
 
     hidden: int = 128
@@ -176,6 +182,7 @@ class HDGT(nn.Module):
     edge_source: str = "updated"
     mlp_ratio: int = 1
     allow_unreachable: bool = False
+    matmul_dtype: str = "float32"
 
     def __post_init__(self):
         if self.frame not in FRAMES:
@@ -187,6 +194,10 @@ class HDGT(nn.Module):
         if self.edge_source not in EDGE_SOURCES:
             raise ValueError(
                 f"HDGT.edge_source must be one of {EDGE_SOURCES}, got {self.edge_source!r}"
+            )
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(
+                f"HDGT.matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
             )
         for name in ("hidden", "num_layers", "num_heads", "num_modes", "num_future", "mlp_ratio"):
             if getattr(self, name) < 1:
@@ -263,10 +274,10 @@ class HDGT(nn.Module):
         }
         node_masks = {"agent": graph.agent_mask}
         if self.use_map:
-            nodes["lane"] = LaneEncoder(self.hidden, name="lane_encoder")(
+            nodes["lane"] = LaneEncoder(self.hidden, self.matmul_dtype, name="lane_encoder")(
                 lane_points, graph.lane_type, graph.lane_light, graph.lane_stop
             )
-            nodes["sign"] = SignEncoder(self.hidden, name="sign_encoder")(
+            nodes["sign"] = SignEncoder(self.hidden, self.matmul_dtype, name="sign_encoder")(
                 sign_points, graph.sign_type
             )
             node_masks["lane"] = graph.lane_mask
@@ -287,6 +298,7 @@ class HDGT(nn.Module):
                 plan,
                 self.edge_source,
                 self.mlp_ratio,
+                self.matmul_dtype,
                 name=f"layer_{i}",
             )(nodes, edges, inputs)
             self.sow("intermediates", "edges", edges)
@@ -310,7 +322,7 @@ class HDGT(nn.Module):
         group = (lambda s: s) if self.heterogeneous else (lambda s: SHARED)
         sources = [s for s in nodes if any(s in r.sources for r in relations)]
         units = {
-            g: ViewShift(self.hidden, name=f"view_shift_{g}")
+            g: ViewShift(self.hidden, self.matmul_dtype, name=f"view_shift_{g}")
             for g in dict.fromkeys(group(s) for s in sources)
         }
         projected = {s: units[group(s)].project(nodes[s]) for s in sources}

@@ -38,6 +38,7 @@ too). The paper's width is ``mlp_ratio=4`` (the authors' release: 3H -> 4H -> H 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 
@@ -216,6 +217,7 @@ class RelationBlock(nn.Module):
       aggregator: "attention" or "gcn".
       update_edges: the block also updates edge features (``update_edge``).
       mlp_ratio: width of the edge MLP (and of the GCN message MLP) in units of H.
+      matmul_dtype: of the matmuls that read features ("bfloat16": ``layers.bf16_matmul``).
 
     The parameters do not depend on the slot count (padding changes no output). A relation
     capped at one slot per destination has a softmax over at most one real slot, which is
@@ -227,22 +229,25 @@ class RelationBlock(nn.Module):
     aggregator: str
     update_edges: bool
     mlp_ratio: int = 1
+    matmul_dtype: str = "float32"
 
     def setup(self):
         h, w = self.hidden, self.mlp_ratio * self.hidden
         attention = self.aggregator == "attention"
+        dense = functools.partial(Dense, matmul_dtype=self.matmul_dtype)
         self.edge_norm = nn.LayerNorm()
         # Everything that reads the edge feature in one matmul: key and value (attention) or
         # the message MLP's first layer (gcn), then the edge MLP's first layer.
-        self.edge_in = Dense((2 * h if attention else w) + (w if self.update_edges else 0))
+        self.edge_in = dense((2 * h if attention else w) + (w if self.update_edges else 0))
         if attention:
-            self.query = Dense(h, use_bias=False)
+            self.query = dense(h, use_bias=False)
         else:
-            self.message_out = Dense(h)
+            self.message_out = dense(h)
         if self.update_edges:
-            self.node_in = Dense(w, use_bias=False)
+            self.node_in = dense(w, use_bias=False)
+            # DeltaPose holds metres: float32 (and only 4 inputs).
             self.pose_in = Dense(w, use_bias=False)
-            self.edge_out = Dense(h)
+            self.edge_out = dense(h)
 
     def project_source(self, u_norm: chex.Array) -> chex.Array:
         """Source-node part of the edge MLP's first layer, per node: [N_src, H] -> [N_src, W]."""
@@ -302,13 +307,15 @@ class NodeUpdate(nn.Module):
 
     hidden: int
     mlp_ratio: int = 1
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, v: chex.Array, v_norm: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
         """v, v_norm: [N, H]; aggs: per relation [N, H] -> [N, H]."""
         del v_norm  # the attention's query already read it
-        v = v + MLP((self.hidden, self.hidden), name="combine")(jnp.concatenate(aggs, axis=-1))
-        ffn = MLP((self.mlp_ratio * self.hidden, self.hidden), name="ffn")
+        combine = MLP((self.hidden, self.hidden), self.matmul_dtype, name="combine")
+        v = v + combine(jnp.concatenate(aggs, axis=-1))
+        ffn = MLP((self.mlp_ratio * self.hidden, self.hidden), self.matmul_dtype, name="ffn")
         return v + ffn(nn.LayerNorm(name="ffn_norm")(v))
 
 
@@ -317,12 +324,13 @@ class GCNNodeUpdate(nn.Module):
 
     hidden: int
     mlp_ratio: int = 1
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, v: chex.Array, v_norm: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
         """v, v_norm: [N, H]; aggs: per relation [N, H] (summed messages) -> [N, H]."""
         total = nn.LayerNorm(name="agg_norm")(sum(aggs))
-        mlp = MLP((self.mlp_ratio * self.hidden, self.hidden), name="update")
+        mlp = MLP((self.mlp_ratio * self.hidden, self.hidden), self.matmul_dtype, name="update")
         return v + mlp(jnp.concatenate([total, v_norm], axis=-1))
 
 
@@ -335,6 +343,7 @@ class HDGTLayer(nn.Module):
       heterogeneous: per-node-type LayerNorm/NodeUpdate parameters (else shared).
       plan: what this layer updates (``plan_layers``).
       edge_source: "previous" (the paper) or "updated"; see the module docstring.
+      matmul_dtype: see ``RelationBlock``.
     """
 
     hidden: int
@@ -345,6 +354,7 @@ class HDGTLayer(nn.Module):
     plan: LayerPlan
     edge_source: str = "updated"
     mlp_ratio: int = 1
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(
@@ -382,6 +392,7 @@ class HDGTLayer(nn.Module):
                 self.aggregator,
                 g in updating_groups,
                 self.mlp_ratio,
+                self.matmul_dtype,
                 name=f"rel_{g}",
             )
             for g in dict.fromkeys(r.group for r in aggregated)
@@ -396,7 +407,7 @@ class HDGTLayer(nn.Module):
 
         update_cls = NodeUpdate if self.aggregator == "attention" else GCNNodeUpdate
         updates = {
-            g: update_cls(self.hidden, self.mlp_ratio, name=f"node_{g}")
+            g: update_cls(self.hidden, self.mlp_ratio, self.matmul_dtype, name=f"node_{g}")
             for g in dict.fromkeys(map(group, self.plan.nodes))
         }
         new_nodes = {t: updates[group(t)](nodes[t], normed[t], aggs[t]) for t in self.plan.nodes}

@@ -9,22 +9,75 @@ from collections.abc import Sequence
 
 import chex
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
+
+MATMUL_DTYPES = ("float32", "bfloat16")
+
+
+@jax.custom_vjp
+def bf16_matmul(x: chex.Array, kernel: chex.Array) -> chex.Array:
+    """``x @ kernel`` ([M, C] x [C, F]) on bfloat16 operands with float32 accumulation and a
+    float32 result; the backward pass is bfloat16 too (cotangents rounded to bfloat16, float32
+    accumulation), as in the usual mixed-precision recipe.
+
+    Each product is written in the form that XLA's CPU backend hands to its bfloat16 (AMX)
+    kernels; the weight gradient as a plain ``dot_general`` over rows would go to a generic
+    kernel several times slower (``benchmarks/NOTES.md``).
+    """
+    return _bf16_forward(x, kernel)[0]
+
+
+def _bf16_forward(x, kernel):
+    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    return jnp.dot(xb, kb, preferred_element_type=jnp.float32), (xb, kb)
+
+
+def _bf16_backward(residuals, grad):
+    xb, kb = residuals
+    gb = grad.astype(jnp.bfloat16)
+    dx = jax.lax.dot_general(gb, kb, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32)
+    dk = jnp.einsum("bmc,bmf->cf", xb[None], gb[None], preferred_element_type=jnp.float32)
+    return dx, dk
+
+
+bf16_matmul.defvjp(_bf16_forward, _bf16_backward)
 
 
 class Dense(nn.Dense):
     """``nn.Dense`` over the last axis, computed as one 2-D matmul: leading axes are merged
-    into rows first (a free reshape). Same parameters as ``nn.Dense``.
+    into rows first (a free reshape). Same parameters (and initialisation) as ``nn.Dense``.
 
     XLA's CPU backend turns the weight gradient of a dot over several leading axes into a
     physical transpose of the input (several contracting dimensions); on edge tensors
     [N_dst, K, W] those transposes cost more than the matmuls themselves
     (``benchmarks/NOTES.md``). With one row axis the gradient is a plain matmul.
+
+    Attributes:
+      matmul_dtype: "float32", or "bfloat16" for ``bf16_matmul`` (float32 parameters, result
+        and bias; only the product's operands are rounded). Use it for inputs of unit scale
+        (normalised features), not for raw coordinates.
     """
 
+    matmul_dtype: str = "float32"
+
+    @nn.compact
     def __call__(self, inputs: chex.Array) -> chex.Array:
         lead = inputs.shape[:-1]
-        out = super().__call__(inputs.reshape(-1, inputs.shape[-1]))
+        x = inputs.reshape(-1, inputs.shape[-1])
+        if self.matmul_dtype == "float32":
+            out = super().__call__(x)
+        elif self.matmul_dtype == "bfloat16":
+            kernel = self.param(
+                "kernel", self.kernel_init, (x.shape[-1], self.features), self.param_dtype
+            )
+            out = bf16_matmul(x, kernel)
+            if self.use_bias:
+                out = out + self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+        else:
+            raise ValueError(
+                f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
+            )
         return out.reshape(*lead, self.features)
 
 
@@ -33,14 +86,16 @@ class MLP(nn.Module):
 
     Attributes:
       features: output width of every layer, e.g. ``(H, H)``.
+      matmul_dtype: see ``Dense``.
     """
 
     features: Sequence[int]
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: chex.Array) -> chex.Array:
         for i, width in enumerate(self.features):
-            x = Dense(width, name=f"dense_{i}")(x)
+            x = Dense(width, matmul_dtype=self.matmul_dtype, name=f"dense_{i}")(x)
             if i < len(self.features) - 1:
                 x = nn.relu(x)
         return x
