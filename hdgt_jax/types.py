@@ -430,6 +430,9 @@ def _validate_lanes(scene: Scene) -> None:
     id_set = set(ids)
     lane_types = {int(v) for v in LaneType}
     light_states = {int(v) for v in LightState}
+    if _lanes_pass(scene, id_set, lane_types, light_states):
+        return
+    # Some check fails: the lane-by-lane checks name the first failure.
     for lane in scene.lanes:
         field = f"lanes[{lane.id}]"
         _validate_polyline(scene, f"{field}.centerline", lane.centerline)
@@ -471,6 +474,9 @@ def _validate_signs(scene: Scene) -> None:
         dup = next(i for i in ids if ids.count(i) > 1)
         _fail(scene, "signs.id", f"duplicate sign id {dup}")
     sign_types = {int(v) for v in SignType}
+    if _signs_pass(scene, sign_types):
+        return
+    # Some check fails: the sign-by-sign checks name the first failure.
     for sign in scene.signs:
         if int(sign.sign_type) not in sign_types:
             _fail(scene, f"signs[{sign.id}].sign_type", f"unknown sign type id {sign.sign_type}")
@@ -481,6 +487,88 @@ def _validate_signs(scene: Scene) -> None:
                 f"signs[{sign.id}].points",
                 f"a polygon needs at least 3 distinct points, got {distinct} ({_REPAIR})",
             )
+
+
+# Every map element at once: the checks of ``_validate_lanes`` / ``_validate_signs`` as a few
+# array operations over all lanes / signs. They only say whether everything passes (any
+# doubt, an exception included, is a no); when not, the element-by-element checks run and
+# raise their message for the first failure.
+
+
+def _polylines_pass(lines: list) -> bool:
+    """Every polyline a finite float [P >= 2, 2] numpy array."""
+    for points in lines:
+        if not (
+            isinstance(points, np.ndarray)
+            and points.dtype.kind == "f"
+            and points.ndim == 2
+            and points.shape[0] >= 2
+            and points.shape[1] == 2
+        ):
+            return False
+    return not lines or bool(np.isfinite(np.concatenate(lines)).all())
+
+
+def _lanes_pass(scene: Scene, id_set: set, lane_types: set, light_states: set) -> bool:
+    try:
+        lanes = scene.lanes
+        lines = [lane.centerline for lane in lanes]
+        if not _polylines_pass(lines):
+            return False
+        if lanes:
+            # Zero length: every point within 1e-9 m of the first one.
+            flat = np.concatenate(lines).astype(np.float64)
+            count = np.array([len(c) for c in lines])
+            start = np.cumsum(count) - count
+            moved = (np.abs(flat - np.repeat(flat[start], count, axis=0)) > 1e-9).any(axis=1)
+            if not np.logical_or.reduceat(moved, start).all():
+                return False
+        lights = []
+        for lane in lanes:
+            if not isinstance(lane.stop_controlled, bool | np.bool_):
+                return False
+            for rel in (lane.left, lane.right, lane.prev, lane.next):
+                if lane.id in rel or not id_set.issuperset(rel):
+                    return False
+            if int(lane.lane_type) not in lane_types:
+                return False
+            if lane.light is not None:
+                light = lane.light
+                if not (
+                    isinstance(light, np.ndarray)
+                    and light.dtype.kind in "iu"
+                    and light.shape == (scene.num_history,)
+                ):
+                    return False
+                lights.append(light)
+        return not lights or bool(np.isin(np.concatenate(lights), sorted(light_states)).all())
+    except Exception:  # the lane-by-lane checks report it
+        return False
+
+
+def _signs_pass(scene: Scene, sign_types: set) -> bool:
+    try:
+        signs = scene.signs
+        if not all(int(sign.sign_type) in sign_types for sign in signs):
+            return False
+        if not _polylines_pass([sign.points for sign in signs]):
+            return False
+        polygons = [sign.points for sign in signs if sign.is_polygon]
+        if not polygons:
+            return True
+        # At least 3 distinct points (to 1e-9 m) per polygon: sort each polygon's rounded
+        # points and count those unlike their predecessor (equal values merge, as in
+        # num_distinct_points).
+        count = np.array([len(p) for p in polygons])
+        owner = np.repeat(np.arange(len(polygons)), count)
+        r = np.round(np.concatenate(polygons).astype(np.float64), 9)
+        order = np.lexsort((r[:, 1], r[:, 0], owner))
+        r, owner = r[order], owner[order]
+        new = np.ones(len(r), bool)
+        new[1:] = (owner[1:] != owner[:-1]) | (r[1:] != r[:-1]).any(axis=1)
+        return bool((np.bincount(owner, weights=new, minlength=len(polygons)) >= 3).all())
+    except Exception:  # the sign-by-sign checks report it
+        return False
 
 
 # ----------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hdgt_jax.data import graph as graph_module
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
@@ -546,3 +547,128 @@ def test_step_count_mismatch_with_config_is_an_error():
     scene = random_scene(2, num_history=11, num_future=80)
     with pytest.raises(ValueError, match="num_history"):
         build_graph(scene, SMALL)
+
+
+# Batched helpers: each gives, per polyline / agent / row, the very floats of the one-at-a-time
+# computation it replaced (graph building must not change when it gets faster).
+
+
+def _random_polylines(rng, num):
+    """Polylines of 2-60 points at map-scale offsets, some with repeated points."""
+    lines = []
+    for _ in range(num):
+        n = int(rng.integers(2, 60))
+        line = np.cumsum(rng.normal(0.0, 3.0, (n, 2)), axis=0) + rng.uniform(-1e4, 1e4, 2)
+        if rng.random() < 0.4 and n > 2:
+            line = line[np.sort(np.concatenate([np.arange(n), rng.integers(0, n, 3)]))]
+        lines.append(line)
+    return lines
+
+
+def test_batched_arc_length_and_interpolation_equal_the_per_polyline_ones():
+    rng = np.random.default_rng(0)
+    lines = _random_polylines(rng, 25)
+    b = pl.batch(lines)
+    rows, s = [], []
+    for i, line in enumerate(lines):
+        cum = pl.arc_length(line)
+        np.testing.assert_array_equal(b.cum[b.start[i] : b.start[i] + len(line)], cum)
+        # Inside, on vertices, at and beyond both ends.
+        q = np.concatenate([rng.uniform(-1.0, cum[-1] + 1.0, 30), cum[:5], [0.0, cum[-1]]])
+        rows.append(np.full(len(q), i))
+        s.append(q)
+    got = pl.interpolate_rows(b, np.concatenate(rows), np.concatenate(s))
+    want = np.concatenate([pl.interpolate_at(lines[i], q) for i, q in enumerate(s)])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_batched_split_and_resample_equals_the_per_polyline_one():
+    rng = np.random.default_rng(1)
+    lines = _random_polylines(rng, 25)
+    for split, num in ((7.5, 5), (20.0, 10), (1e3, 2)):
+        many = pl.split_and_resample_many(pl.batch(lines), split, num)
+        assert len(many.owner) == many.num_pieces.sum()
+        for i, line in enumerate(lines):
+            one = pl.split_and_resample(line, split, num)
+            at = many.owner == i
+            assert many.num_pieces[i] == len(one.cuts) - 1
+            np.testing.assert_array_equal(many.start[at], one.cuts[:-1])
+            np.testing.assert_array_equal(many.end[at], one.cuts[1:])
+            for field in ("points", "first", "last", "reference"):
+                np.testing.assert_array_equal(getattr(many, field)[at], getattr(one, field))
+
+
+def test_batched_polygons_equal_the_per_polygon_ones():
+    rng = np.random.default_rng(2)
+    polygons = [rng.normal(0.0, 5.0, (int(rng.integers(3, 9)), 2)) + 3e3 for _ in range(20)]
+    polygons.append(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]]))  # collinear
+    refs = pl.polygon_references(polygons)
+    shapes = pl.resample_polygons(polygons, 7)
+    for i, p in enumerate(polygons):
+        np.testing.assert_array_equal(refs[i], pl.polygon_reference(p))
+        np.testing.assert_array_equal(shapes[i], pl.resample_polygon(p, 7))
+
+
+def test_batched_projection_equals_the_per_polyline_one():
+    rng = np.random.default_rng(3)
+    lines = _random_polylines(rng, 12)
+    b = pl.batch(lines)
+    rows = rng.integers(0, len(lines), 200)
+    # Near their polyline, and exactly on its vertices (ties between two segments).
+    query = np.stack([lines[r][rng.integers(len(lines[r]))] for r in rows])
+    query[::2] += rng.normal(0.0, 4.0, query[::2].shape)
+    got = pl.project_arc_length_rows(b, rows, query)
+    want = [pl.project_arc_length(lines[r], query[k : k + 1])[0] for k, r in enumerate(rows)]
+    np.testing.assert_array_equal(got, want)
+
+
+def test_batched_history_fill_and_unwrap_equal_the_per_agent_ones():
+    rng = np.random.default_rng(4)
+    m, h = 40, 11
+    valid = rng.random((m, h)) < 0.5
+    valid[np.arange(m), rng.integers(0, h, m)] = True  # at least one valid step per agent
+    values = rng.normal(0.0, 10.0, (m, h, 3))
+    values[~valid] = np.nan  # never read
+    heading = np.where(valid, rng.uniform(-3 * np.pi, 3 * np.pi, (m, h)), np.nan)
+    filled = graph_module._interpolate_history(values, valid)
+    unwrapped = graph_module._unwrap_valid(heading, valid)
+    steps = np.arange(h)
+    for i in range(m):
+        good = np.flatnonzero(valid[i])
+        for c in range(3):
+            np.testing.assert_array_equal(
+                filled[i, :, c], np.interp(steps, good, values[i, good, c])
+            )
+        np.testing.assert_array_equal(unwrapped[i, good], np.unwrap(heading[i, good]))
+        np.testing.assert_array_equal(unwrapped[i, ~valid[i]], heading[i, ~valid[i]])
+
+
+def test_nearest_candidates_from_a_matrix_and_from_a_list_agree_ties_by_index():
+    rng = np.random.default_rng(5)
+    dist = np.round(rng.uniform(0.0, 5.0, (30, 25)), 0)  # many ties
+    candidate = rng.random((30, 25)) < 0.4
+    rows, cols = np.nonzero(candidate)
+    for k in (1, 3, 40):
+        index, mask = graph_module.select_nearest(dist, candidate, k)
+        from_list = graph_module._nearest_of(rows, cols, dist[rows, cols], 30, k)
+        np.testing.assert_array_equal(from_list[0], index)
+        np.testing.assert_array_equal(from_list[1], mask)
+        for v in range(30):
+            nearest = sorted(np.flatnonzero(candidate[v]), key=lambda u: (dist[v, u], u))[:k]
+            np.testing.assert_array_equal(index[v, : len(nearest)], nearest)
+            assert mask[v].sum() == len(nearest) and not index[v, len(nearest) :].any()
+
+
+def test_the_first_bad_lane_and_sign_are_named_when_several_are_bad():
+    s = random_scene(6, num_lanes=6, num_signs=4)
+    l1, l3 = s.lanes[1], s.lanes[3]
+    lanes = list(s.lanes)
+    lanes[1] = dataclasses.replace(l1, lane_type=77)
+    lanes[3] = dataclasses.replace(l3, centerline=l3.centerline[:1])
+    with pytest.raises(ValueError, match=rf"lanes\[{l1.id}\]\.lane_type"):
+        dataclasses.replace(s, lanes=tuple(lanes)).validate()
+    signs = list(s.signs)
+    signs[0] = dataclasses.replace(signs[0], sign_type=99)
+    signs[2] = dataclasses.replace(signs[2], points=np.full((3, 2), np.nan))
+    with pytest.raises(ValueError, match=rf"signs\[{signs[0].id}\]\.sign_type"):
+        dataclasses.replace(s, signs=tuple(signs)).validate()

@@ -57,8 +57,8 @@ def build_graph(
     origin = scene_origin(scene)
     scene = _shifted(scene, -origin)
     agents = _agent_nodes(scene, cfg)
-    lanes = _lane_nodes(scene, cfg)
-    signs = _sign_nodes(scene, cfg)
+    lanes = _lane_nodes(scene, cfg, -origin)
+    signs = _sign_nodes(scene, cfg, -origin)
     truncated = {"agents_unobserved": agents.pop("unobserved")}
     target_xy = agents["ref"][agents["is_target"], :2]
     for name, nodes, limit in (
@@ -67,9 +67,12 @@ def build_graph(
         ("signs", signs, cfg.max_signs),
     ):
         truncated[name] = _truncate(nodes, target_xy, limit, scene.scene_id, name)
-    edges = {}
+    edges, distances = {}, {}
+    eps = agent_radius(agents, cfg, scene.dt * scene.num_future)
     for name in EDGE_TYPES:
-        edges[name], truncated[name] = _edge_set(EdgeType(name), agents, lanes, signs, scene, cfg)
+        edges[name], truncated[name] = _edge_set(
+            EdgeType(name), agents, lanes, signs, eps, cfg, distances
+        )
     graph = _assemble(agents, lanes, signs, edges, truncated, cfg, scene_index, float_dtype)
     return graph.replace(scene_origin=origin)
 
@@ -87,19 +90,12 @@ def scene_origin(scene: Scene) -> np.ndarray:
 
 
 def _shifted(scene: Scene, offset: np.ndarray) -> Scene:
-    """The scene translated by ``offset`` [2] (float64)."""
+    """The scene's agents translated by ``offset`` [2] (float64). Lanes and signs are
+    translated by ``_lane_nodes`` / ``_sign_nodes`` as they gather their points."""
     return dataclasses.replace(
         scene,
         agents=dataclasses.replace(
             scene.agents, xy=np.asarray(scene.agents.xy, np.float64) + offset
-        ),
-        lanes=tuple(
-            dataclasses.replace(lane, centerline=np.asarray(lane.centerline, np.float64) + offset)
-            for lane in scene.lanes
-        ),
-        signs=tuple(
-            dataclasses.replace(sign, points=np.asarray(sign.points, np.float64) + offset)
-            for sign in scene.signs
         ),
     )
 
@@ -122,61 +118,91 @@ def _check_steps(scene: Scene, cfg: GraphConfig) -> None:
 
 
 def _interpolate_history(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Fills invalid steps of ``values [H, C]`` linearly from the valid ones (ends held)."""
-    steps = np.arange(values.shape[0])
-    good = np.flatnonzero(valid)
-    return np.stack(
-        [np.interp(steps, good, values[good, c]) for c in range(values.shape[1])], axis=-1
-    )
+    """Fills invalid steps of ``values [M, H, C]`` linearly from the valid ones (ends held),
+    per row; ``valid [M, H]`` has a valid step in every row. ``np.interp``'s formula, all
+    rows and channels at once."""
+    m, h = valid.shape
+    steps = np.arange(h)
+    prev = np.maximum.accumulate(np.where(valid, steps, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(valid, steps, h)[:, ::-1], axis=1)[:, ::-1]
+    first = np.argmax(valid, axis=1)[:, None]
+    last = (h - 1 - np.argmax(valid[:, ::-1], axis=1))[:, None]
+    inside = (prev >= 0) & (nxt < h) & ~valid
+    lo = np.where(prev >= 0, prev, first)
+    hi = np.where(nxt < h, nxt, last)
+    row = np.arange(m)[:, None]
+    v_lo, v_hi = values[row, lo], values[row, hi]
+    width = np.where(inside, hi - lo, 1).astype(np.float64)
+    slope = (v_hi - v_lo) / width[..., None]
+    interpolated = slope * (steps - lo).astype(np.float64)[..., None] + v_lo
+    held = np.where((prev >= 0)[..., None], v_lo, v_hi)  # valid steps: v_lo is the value
+    return np.where(inside[..., None], interpolated, held)
+
+
+def _unwrap_valid(heading: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``np.unwrap`` of each row's valid steps of ``heading [M, H]`` (other steps as given):
+    the valid values are moved to the front of the row, the rest of it holds the last one
+    (no correction there), unwrapped along the row and moved back."""
+    order = np.argsort(~valid, axis=1, kind="stable")
+    packed = np.take_along_axis(heading, order, axis=1)
+    packed_valid = np.take_along_axis(valid, order, axis=1)
+    count = valid.sum(axis=1)
+    row = np.arange(len(heading))
+    packed = np.where(packed_valid, packed, packed[row, count - 1][:, None])
+    out = heading.copy()
+    at_row, _ = np.nonzero(packed_valid)
+    out[at_row, order[packed_valid]] = np.unwrap(packed, axis=1)[packed_valid]
+    return out
 
 
 def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    """Agent nodes, all agents at once (see the module docstring, step 1)."""
     a = scene.agents
     h = scene.num_history
     obs_valid = a.valid[:, :h]
     observed = obs_valid.any(axis=1)
     rows = np.flatnonzero(observed)
-    hist = np.zeros((len(rows), h, len(AGENT_FEATURES)))
-    ref = np.zeros((len(rows), 3))
-    speed = np.zeros(len(rows))
-    for out, i in enumerate(rows):
-        valid = obs_valid[i]
-        last = int(np.flatnonzero(valid)[-1])
-        extrapolated = np.arange(h) > last
-        heading = a.heading[i, :h].copy()
-        heading[valid] = np.unwrap(heading[valid])
-        raw = np.concatenate(
-            [
-                a.xy[i, :h],
-                a.vel[i, :h],
-                heading[:, None],
-                a.length[i, :h, None],
-                a.width[i, :h, None],
-            ],
-            axis=-1,
-        )
-        raw = _interpolate_history(raw, valid)
-        # An agent last seen before the current step is carried on at its last velocity (as
-        # the authors' release does), so its reference pose, radius, DeltaPoses and future
-        # labels use where it is now, not a stale position; those steps are flagged.
-        raw[extrapolated, :2] = raw[last, :2] + np.outer(
-            (np.flatnonzero(extrapolated) - last) * scene.dt, raw[last, 2:4]
-        )
-        ref[out] = (raw[-1, 0], raw[-1, 1], geometry.wrap_angle(a.heading[i, last]))
-        speed[out] = np.linalg.norm(a.vel[i, last])
-        dth = raw[:, 4] - ref[out, 2]
-        hist[out] = np.concatenate(
-            [
-                geometry.to_local(raw[:, :2], ref[out]),
-                geometry.rotate(raw[:, 2:4], -ref[out, 2]),
-                np.cos(dth)[:, None],
-                np.sin(dth)[:, None],
-                raw[:, 5:7],
-                valid[:, None],
-                extrapolated[:, None],
-            ],
-            axis=-1,
-        )
+    valid = obs_valid[rows]
+    m = len(rows)
+    steps = np.arange(h)
+    last = h - 1 - np.argmax(valid[:, ::-1], axis=1)
+    extrapolated = steps[None] > last[:, None]
+    raw = np.concatenate(
+        [
+            a.xy[rows, :h],
+            a.vel[rows, :h],
+            _unwrap_valid(a.heading[rows, :h], valid)[..., None],
+            a.length[rows, :h, None],
+            a.width[rows, :h, None],
+        ],
+        axis=-1,
+    )
+    raw = _interpolate_history(raw, valid)
+    # An agent last seen before the current step is carried on at its last velocity (as
+    # the authors' release does), so its reference pose, radius, DeltaPoses and future
+    # labels use where it is now, not a stale position; those steps are flagged.
+    at_last = raw[np.arange(m), last]
+    ahead = ((steps[None] - last[:, None]) * scene.dt)[..., None] * at_last[:, None, 2:4]
+    raw[..., :2] = np.where(extrapolated[..., None], at_last[:, None, :2] + ahead, raw[..., :2])
+    heading_last = geometry.wrap_angle(a.heading[rows, last])
+    ref = np.stack([raw[:, -1, 0], raw[:, -1, 1], heading_last], axis=-1)
+    ref = ref.reshape(m, 3)
+    # One norm per agent: np.linalg.norm of a vector (a dot product) can differ in the last
+    # bit from the norm along an axis, and the radius decides edges.
+    speed = np.array([np.linalg.norm(v) for v in a.vel[rows, last]], np.float64).reshape(m)
+    dth = raw[..., 4] - ref[:, 2, None]
+    hist = np.concatenate(
+        [
+            geometry.to_local(raw[..., :2], ref[:, None]),
+            geometry.rotate(raw[..., 2:4], -ref[:, 2, None]),
+            np.cos(dth)[..., None],
+            np.sin(dth)[..., None],
+            raw[..., 5:7],
+            valid[..., None],
+            extrapolated[..., None],
+        ],
+        axis=-1,
+    ).reshape(m, h, len(AGENT_FEATURES))
     fut_valid = a.valid[rows, h:]
     future = geometry.to_local(np.nan_to_num(a.xy[rows, h:]), ref[:, None])
     future = np.where(fut_valid[..., None], future, 0.0)
@@ -201,85 +227,117 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     }
 
 
-def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
-    """Splits lanes into pieces and maps their topology onto the pieces."""
-    lines = {lane.id: np.asarray(lane.centerline, np.float64) for lane in scene.lanes}
-    split = {
-        lane.id: pl.split_and_resample(lines[lane.id], cfg.lane_split_m, cfg.lane_points)
-        for lane in scene.lanes
-    }
-    lane_pieces, owner, order, start = {}, [], [], 0
-    for lane in scene.lanes:
-        count = len(split[lane.id].cuts) - 1
-        lane_pieces[lane.id] = np.arange(start, start + count)
-        owner.extend([lane] * count)
-        order.extend(range(count))
-        start += count
-    n = start
-    adjacency = {rel: np.zeros((n, n), bool) for rel in _LANE_RELATIONS}  # [dst, src]
-    for p, (lane, k) in enumerate(zip(owner, order, strict=True)):
-        ids = lane_pieces[lane.id]
-        nxt = [ids[k + 1]] if k + 1 < len(ids) else [lane_pieces[j][0] for j in lane.next]
-        prv = [ids[k - 1]] if k > 0 else [lane_pieces[j][-1] for j in lane.prev]
-        adjacency[EdgeType.LANE_NEXT][p, nxt] = True
-        adjacency[EdgeType.LANE_PREV][p, prv] = True
-    for lane in scene.lanes:
-        for rel, ids_of in ((EdgeType.LANE_LEFT, lane.left), (EdgeType.LANE_RIGHT, lane.right)):
-            for other in ids_of:
-                overlap = _overlapping_pieces(split[lane.id], lines[other], split[other])
-                adjacency[rel][np.ix_(lane_pieces[lane.id], lane_pieces[other])] |= overlap
-    parts = [split[lane.id] for lane in scene.lanes]
-    ref = np.concatenate([np.zeros((0, 3))] + [q.reference for q in parts])
-    samples = np.concatenate([np.zeros((0, cfg.lane_points, 2))] + [q.points for q in parts])
-    points = geometry.to_local(samples, ref[:, None])
+def _lane_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
+    """Splits the lanes (translated by ``offset``) into pieces, all lanes at once, and maps
+    their topology onto the pieces."""
+    lanes = scene.lanes
+    lines = pl.batch([lane.centerline for lane in lanes], offset)
+    pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.lane_points)
+    n = len(pieces.owner)
+    first = pieces.first_piece
+    last = first + pieces.num_pieces - 1
+    row = {lane.id: i for i, lane in enumerate(lanes)}
+    adjacency = {}  # relation -> [E, 2] (dst, src) piece pairs
+    # Consecutive pieces of a lane, then a lane's last (first) piece to the first (last)
+    # pieces of its successors (predecessors).
+    inner = np.flatnonzero(pieces.owner[1:] == pieces.owner[:-1])
+    for rel, attr, dst_end, src_end, step in (
+        (EdgeType.LANE_NEXT, "next", last, first, 1),
+        (EdgeType.LANE_PREV, "prev", first, last, -1),
+    ):
+        links = np.array(
+            [(i, row[j]) for i, lane in enumerate(lanes) for j in getattr(lane, attr)], np.int64
+        ).reshape(-1, 2)
+        within = inner if step == 1 else inner + 1
+        adjacency[rel] = _pairs(
+            np.concatenate([within, dst_end[links[:, 0]]]),
+            np.concatenate([within + step, src_end[links[:, 1]]]),
+            n,
+        )
+    for rel, attr in ((EdgeType.LANE_LEFT, "left"), (EdgeType.LANE_RIGHT, "right")):
+        links = np.array(
+            [(i, row[j]) for i, lane in enumerate(lanes) for j in getattr(lane, attr)], np.int64
+        ).reshape(-1, 2)
+        adjacency[rel] = _pairs(*_overlapping_pieces(pieces, lines, links), n)
+    ref = pieces.reference
+    points = geometry.to_local(pieces.points, ref[:, None])
+    h = scene.num_history
     light = np.array(
-        [
-            np.zeros(scene.num_history, np.int32) if lane.light is None else lane.light
-            for lane in owner
-        ],
+        [np.zeros(h, np.int32) if lane.light is None else lane.light for lane in lanes],
         np.int32,
-    ).reshape(n, scene.num_history)
+    ).reshape(len(lanes), h)
+    owner = pieces.owner
     return {
         "points": points,
-        "type": np.array([lane.lane_type for lane in owner], np.int32),
-        "light": light,
-        "stop": np.array([lane.stop_controlled for lane in owner], bool),
+        "type": np.array([lane.lane_type for lane in lanes], np.int32).reshape(-1)[owner],
+        "light": light[owner],
+        "stop": np.array([lane.stop_controlled for lane in lanes], bool).reshape(-1)[owner],
         "ref": ref,
         "adjacency": adjacency,
-        "lane_id": np.array([lane.id for lane in owner], np.int64),
+        "lane_id": np.array([lane.id for lane in lanes], np.int64).reshape(-1)[owner],
     }
 
 
-def _overlapping_pieces(pieces: pl.Pieces, other: np.ndarray, other_pieces: pl.Pieces):
-    """[n, m] whether piece i of a lane overlaps piece j of its neighbour ``other``: the
-    arc-length span of piece i's end points projected onto the neighbour meets piece j's
-    span (no overlap where the piece lies beyond the neighbour's ends)."""
-    ends = np.stack([pieces.first, pieces.last], axis=1).reshape(-1, 2)
-    s = pl.project_arc_length(other, ends).reshape(-1, 2)
-    lo, hi = s.min(axis=1)[:, None], s.max(axis=1)[:, None]
-    a, b = other_pieces.cuts[None, :-1], other_pieces.cuts[None, 1:]
-    return np.minimum(hi, b) - np.maximum(lo, a) > 1e-6
+def _pairs(dst: np.ndarray, src: np.ndarray, n: int) -> np.ndarray:
+    """[E, 2] the distinct (dst, src) pairs of nodes ``0..n-1``, in row-major order (the
+    order ``np.nonzero`` gives for the [n, n] adjacency matrix)."""
+    code = np.unique(np.asarray(dst, np.int64) * n + np.asarray(src, np.int64))
+    return np.stack([code // n, code % n], axis=-1).reshape(-1, 2)
 
 
-def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
-    shapes, types, refs = [], [], []
-    for sign in scene.signs:
-        pts = np.asarray(sign.points, np.float64)
-        if sign.is_polygon:
-            shapes.append(pl.resample_polygon(pts, cfg.sign_points))
-            refs.append(pl.polygon_reference(pts))
-            types.append(sign.sign_type)
-            continue
-        pieces = pl.split_and_resample(pts, cfg.lane_split_m, cfg.sign_points)
-        shapes.extend(pieces.points)
-        refs.extend(pieces.reference)
-        types.extend([sign.sign_type] * len(pieces.reference))
-    n = len(shapes)
-    ref = np.array(refs).reshape(n, 3)
-    points = geometry.to_local(np.array(shapes).reshape(n, cfg.sign_points, 2), ref[:, None])
+def _overlapping_pieces(
+    pieces: pl.PieceBatch, lines: pl.PolylineBatch, links: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The (piece, neighbour piece) pairs that overlap, over all ``links [P, 2]`` (lane,
+    neighbour lane; polylines of the lane batch ``lines``): the arc-length span of a piece's end
+    points projected onto the neighbour meets the neighbour piece's span (no overlap where
+    the piece lies beyond the neighbour's ends). Returns the piece indices of both ends."""
+    first = pieces.first_piece
+    lane, other = links[:, 0], links[:, 1]
+    link, k = pl.ragged_index(pieces.num_pieces[lane])
+    piece = first[lane][link] + k  # [E] every piece of every linked lane
+    ends = np.stack([pieces.first[piece], pieces.last[piece]], axis=1).reshape(-1, 2)
+    s = pl.project_arc_length_rows(lines, np.repeat(other[link], 2), ends)
+    s = s.reshape(-1, 2)
+    lo, hi = s.min(axis=1), s.max(axis=1)
+    e, j = pl.ragged_index(pieces.num_pieces[other[link]])
+    near = first[other[link]][e] + j  # every piece of the neighbour, per piece e
+    overlap = np.minimum(hi[e], pieces.end[near]) - np.maximum(lo[e], pieces.start[near]) > 1e-6
+    return piece[e][overlap], near[overlap]
+
+
+def _sign_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
+    """Sign nodes (translated by ``offset``): a polygon is one node, a polyline is split like
+    a lane; nodes in sign order."""
+    signs = scene.signs
+    flags = [sign.is_polygon for sign in signs]
+    is_polygon = np.array(flags, bool).reshape(-1)
+    polygons = [
+        np.asarray(sign.points, np.float64) + offset
+        for sign, flag in zip(signs, flags, strict=True)
+        if flag
+    ]
+    lines = pl.batch(
+        [sign.points for sign, flag in zip(signs, flags, strict=True) if not flag], offset
+    )
+    pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.sign_points)
+    nodes = np.ones(len(signs), np.int64)
+    nodes[~is_polygon] = pieces.num_pieces
+    start = np.cumsum(nodes) - nodes
+    n = int(nodes.sum())
+    ref = np.zeros((n, 3))
+    samples = np.zeros((n, cfg.sign_points, 2))
+    at = start[is_polygon]
+    samples[at] = pl.resample_polygons(polygons, cfg.sign_points)
+    ref[at] = pl.polygon_references(polygons)
+    line, k = pl.ragged_index(pieces.num_pieces)
+    at = start[~is_polygon][line] + k
+    samples[at] = pieces.points
+    ref[at] = pieces.reference
+    types = np.array([sign.sign_type for sign in signs], np.int32).reshape(-1)
     return {
-        "points": points,
-        "type": np.array(types, np.int32).reshape(n),
+        "points": geometry.to_local(samples, ref[:, None]),
+        "type": np.repeat(types, nodes),
         "ref": ref,
     }
 
@@ -302,7 +360,13 @@ def _truncate(nodes: dict, target_xy: np.ndarray, limit: int, scene_id: str, nam
     keep = np.sort(np.argsort(np.round(dist, _DIST_DECIMALS), kind="stable")[:limit])
     for key, value in list(nodes.items()):
         if key == "adjacency":
-            nodes[key] = {rel: m[np.ix_(keep, keep)] for rel, m in value.items()}
+            # Pairs between kept nodes, renumbered (keep is sorted: the order stays).
+            new = np.full(n, -1)
+            new[keep] = np.arange(len(keep))
+            nodes[key] = {}
+            for rel, pairs in value.items():
+                renamed = new[pairs]
+                nodes[key][rel] = renamed[(renamed >= 0).all(axis=1)]
         else:
             nodes[key] = value[keep]
     return n - limit
@@ -333,23 +397,44 @@ def radius_threshold(etype: EdgeType, eps: np.ndarray) -> np.ndarray:
     return eps[:, None] if etype.dst == "agent" else eps[None, :]
 
 
-def _edge_set(etype: EdgeType, agents, lanes, signs, scene, cfg) -> tuple[dict, int]:
+def _distance(dst_ref: np.ndarray, src_ref: np.ndarray) -> np.ndarray:
+    """Distances between reference points (np.linalg.norm along the last axis, as
+    sqrt(dx * dx + dy * dy): the same floats, without a reduction over a length-2 axis)."""
+    dx, dy = dst_ref[..., 0] - src_ref[..., 0], dst_ref[..., 1] - src_ref[..., 1]
+    return np.sqrt(dx * dx + dy * dy)
+
+
+def _edge_set(etype: EdgeType, agents, lanes, signs, eps, cfg, distances) -> tuple[dict, int]:
+    """One edge type; ``eps`` is ``agent_radius`` per agent node and ``distances`` caches the
+    [N_dst, N_src] distance matrices by (dst, src) node type (a reversed pair transposes:
+    |a - b| and |b - a| are the same floats)."""
     nodes = {"agent": agents, "lane": lanes, "sign": signs}
     src, dst = nodes[etype.src], nodes[etype.dst]
-    dist = np.linalg.norm(dst["ref"][:, None, :2] - src["ref"][None, :, :2], axis=-1)
+    k = cfg.max_in_edges[etype.value]
     if etype in _LANE_RELATIONS:
-        candidate = lanes["adjacency"][etype]
+        # Few candidates (the topology's pairs): sorted as a list.
+        rows, cols = lanes["adjacency"][etype].T
+        dist = _distance(dst["ref"][rows], src["ref"][cols])
+        index, mask = _nearest_of(rows, cols, dist, len(dst["ref"]), k)
+        num_candidates = len(rows)
     else:
-        eps = agent_radius(agents, cfg, scene.dt * scene.num_future)
-        candidate = dist < radius_threshold(etype, eps)
-    index, mask = select_nearest(dist, candidate, cfg.max_in_edges[etype.value])
+        key = (etype.dst, etype.src)
+        if key not in distances:
+            if key[::-1] in distances:
+                distances[key] = distances[key[::-1]].T
+            else:
+                distances[key] = _distance(dst["ref"][:, None], src["ref"][None])
+        # Many candidates: sorting each row of the matrix is faster than sorting a list.
+        candidate = distances[key] < radius_threshold(etype, eps)
+        index, mask = select_nearest(distances[key], candidate, k)
+        num_candidates = int(candidate.sum())
     pose = (
         geometry.delta_pose(src["ref"][index], dst["ref"][:, None])
         if len(src["ref"])
         else (np.zeros(index.shape + (4,)))
     )
     pose = np.where(mask[..., None], pose, _IDENTITY_POSE)
-    return {"src": index, "mask": mask, "pose": pose}, int(candidate.sum() - mask.sum())
+    return {"src": index, "mask": mask, "pose": pose}, int(num_candidates - mask.sum())
 
 
 def select_nearest(dist: np.ndarray, candidate: np.ndarray, k: int):
@@ -371,6 +456,22 @@ def select_nearest(dist: np.ndarray, candidate: np.ndarray, k: int):
         order = np.pad(order, ((0, 0), (0, pad)))
         mask = np.pad(mask, ((0, 0), (0, pad)))
     return np.where(mask, order, 0), mask
+
+
+def _nearest_of(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_dst: int, k: int):
+    """``select_nearest`` from a list of candidate pairs (``rows`` / ``cols`` in row-major
+    order, as ``np.nonzero`` gives them, and their distances): per row, by rounded distance,
+    then by source index."""
+    order = np.lexsort((np.round(dist, _DIST_DECIMALS), rows))  # stable: ties keep cols order
+    rows, cols = rows[order], cols[order]
+    per_row = np.bincount(rows, minlength=n_dst)
+    rank = np.arange(len(rows)) - (np.cumsum(per_row) - per_row)[rows]
+    keep = rank < k
+    index = np.zeros((n_dst, k), np.int64)
+    mask = np.zeros((n_dst, k), bool)
+    index[rows[keep], rank[keep]] = cols[keep]
+    mask[rows[keep], rank[keep]] = True
+    return index, mask
 
 
 # ----------------------------------------------------------------------------------------
