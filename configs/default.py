@@ -78,6 +78,9 @@ def get_config() -> ml_collections.ConfigDict:
     # "bfloat16": the feature matmuls take bfloat16 operands (float32 accumulation and
     # parameters); several times faster on CPUs with bfloat16 matrix units (AMX) and GPUs.
     config.model.matmul_dtype = "float32"
+    # Consecutive layers with equal plans (from 4 layers) as one nn.scan: compile time barely
+    # grows with depth. False unrolls them (same function; parameters layer_i).
+    config.model.scan_layers = True
 
     # AdamW with linear warm-up, then linear decay to 0 (paper Sec. 4.1.3).
     config.optim = ml_collections.ConfigDict()

@@ -1,7 +1,7 @@
 r"""Speed and size of HDGT on a fixed workload: ``python -m hdgt_jax.benchmark``.
 
   python -m hdgt_jax.benchmark [--workload W|synthetic|CONFIG.py] [--layers N]
-      [--batch-size B] [--repeats R] [--json]
+      [--batch-size B] [--repeats R] [--matmul-dtype float32|bfloat16] [--json]
 
 Workloads:
 
@@ -19,8 +19,10 @@ Workloads:
 
 Reports: parameters; compile time of the train step and of predict (separately); median /
 min / max seconds per batch and per scene over ``--repeats`` timed runs after a warm-up, and
-scenes/s; peak RSS; XLA's FLOP estimate of a train step (``cost_analysis``), the achieved
-GFLOP/s and its ratio to an f32 matmul peak measured in the same process; padding efficiency
+scenes/s; peak RSS; XLA's FLOP estimate of a train step (``cost_analysis``, of the unrolled
+layers: ``train_step_flops``), the achieved GFLOP/s and its ratio to the matmul peaks
+measured in the same process (float32, and bfloat16 operands with float32 accumulation;
+``fraction_of_peak`` is against the peak of the model's ``matmul_dtype``); padding efficiency
 (real / padded slots per node and edge type); graph-building time per scene (one core) for
 synthetic and, where ``../shared/fixtures`` exists, real Waymo fixture scenes. ``--json``
 prints one JSON object instead of the table.
@@ -283,16 +285,30 @@ def _timed(fn: Callable[[], Any], repeats: int) -> list[float]:
     return times
 
 
-def matmul_peak_gflops(n: int = 2048, repeats: int = 10) -> float:
-    """Median GFLOP/s of an f32 [n, n] @ [n, n] matmul through XLA in this process."""
-    x = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    mm = jax.jit(lambda a, b: a @ b)
+def matmul_peak_gflops(n: int = 2048, repeats: int = 10, dtype: str = "float32") -> float:
+    """Median GFLOP/s of an [n, n] @ [n, n] matmul through XLA in this process: float32, or
+    bfloat16 operands with float32 accumulation (``dtype="bfloat16"``)."""
+    x = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
+    mm = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32))
     jax.block_until_ready(mm(x, x))
     return 2 * n**3 / statistics.median(_timed(lambda: mm(x, x), repeats)) / 1e9
 
 
-def _flops(compiled: Any) -> float:
-    cost = compiled.cost_analysis()
+def train_step_flops(model_cfg: ml_collections.ConfigDict, num_future: int, batch: Batch) -> float:
+    """XLA's FLOP estimate of one train step, from the lowered program of the model with
+    unrolled layers: a scanned body (``HDGT.scan_layers``) is counted once by the cost
+    analysis, whatever its trip count, while unrolled it is counted per layer. The lowered
+    estimate is within 1 % of the compiled one (48.2 vs 48.6 GFLOP on W at 3 layers)."""
+    unrolled = model_cfg.copy_and_resolve_references()
+    unrolled.scan_layers = False
+    model = run_config.make_model(unrolled, num_future)
+    tx, _ = training.make_optimizer(5e-4, 1e-4, 10, 1000)
+    state = jax.eval_shape(lambda: training.create_train_state(jax.random.key(0), model, batch, tx))
+    return _flops(training.make_train_step().lower(state, batch, jax.random.key(1)))
+
+
+def _flops(program: Any) -> float:
+    cost = program.cost_analysis()
     if isinstance(cost, Sequence):  # older jax: one dict per device
         cost = cost[0]
     return float(cost.get("flops", float("nan")))
@@ -345,12 +361,21 @@ def _build_ms(scenes, cfg: GraphConfig, repeats: int = 3) -> float:
     return 1e3 * best
 
 
-def run(name: str, *, layers: int | None, batch_size: int, repeats: int) -> dict[str, Any]:
+def run(
+    name: str,
+    *,
+    layers: int | None,
+    batch_size: int,
+    repeats: int,
+    matmul_dtype: str | None = None,
+) -> dict[str, Any]:
     """Every measurement of the module docstring, as one JSON-able dict."""
     w = workload(name)
     model_cfg = w.model_config.copy_and_resolve_references()
     if layers:
         model_cfg.num_layers = layers
+    if matmul_dtype:
+        model_cfg.matmul_dtype = matmul_dtype
     model = run_config.make_model(model_cfg, w.graph_config.num_future)
     graphs = w.make_graphs(batch_size)
     batch = jax.device_put(collate(graphs))
@@ -363,7 +388,7 @@ def run(name: str, *, layers: int | None, batch_size: int, repeats: int) -> dict
     start = time.perf_counter()
     compiled_step = step.lower(state, batch, rng).compile()
     compile_train = time.perf_counter() - start
-    flops = _flops(compiled_step)
+    flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
 
     def train_once():
         nonlocal state
@@ -381,6 +406,8 @@ def run(name: str, *, layers: int | None, batch_size: int, repeats: int) -> dict
     infer_times = _timed(lambda: compiled_predict(state.params, batch), repeats)
 
     peak = matmul_peak_gflops()
+    peak_bf16 = matmul_peak_gflops(dtype="bfloat16")
+    dtype = model_cfg.get("matmul_dtype", "float32")
     median_train = statistics.median(train_times)
     achieved = flops / median_train / 1e9
     return {
@@ -401,8 +428,13 @@ def run(name: str, *, layers: int | None, batch_size: int, repeats: int) -> dict
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "gflops_per_step": flops / 1e9,
         "achieved_gflops": achieved,
+        "matmul_dtype": dtype,
         "matmul_peak_gflops": peak,
-        "fraction_of_peak": achieved / peak,
+        "matmul_peak_bf16_gflops": peak_bf16,
+        # Against the peak of the matmuls the model runs (bfloat16 or float32) ...
+        "fraction_of_peak": achieved / (peak_bf16 if dtype == "bfloat16" else peak),
+        # ... and against the float32 peak whatever the model runs.
+        "fraction_of_f32_peak": achieved / peak,
         "padding_efficiency": padding_efficiency(collate(graphs)),
         "graph_build_ms_per_scene": graph_building_ms(),
         "devices": [str(d) for d in jax.devices()],
@@ -418,7 +450,8 @@ def format_report(r: Mapping[str, Any]) -> str:
     t, i = r["train_s_per_batch"], r["infer_s_per_batch"]
     lines = [
         f"workload {r['workload']}: hidden {r['hidden']}, {r['layers']} layers, batch {b}, "
-        f"{r['params'] / 1e6:.2f} M parameters ({', '.join(r['devices'])})",
+        f"{r['params'] / 1e6:.2f} M parameters, {r['matmul_dtype']} matmuls "
+        f"({', '.join(r['devices'])})",
         f"compile: train step {r['compile_s']:.1f} s, predict {r['compile_predict_s']:.1f} s",
         f"train step: {t['median']:.3f} s per batch (min {t['min']:.3f}, max {t['max']:.3f}; "
         f"{r['repeats']} runs) = {t['median'] / b:.3f} s per scene, "
@@ -426,8 +459,10 @@ def format_report(r: Mapping[str, Any]) -> str:
         f"predict:    {i['median']:.3f} s per batch (min {i['min']:.3f}, max {i['max']:.3f}) = "
         f"{i['median'] / b:.4f} s per scene, {r['infer_scenes_per_s']:.1f} scenes/s",
         f"XLA cost analysis: {r['gflops_per_step']:.1f} GFLOP per train step -> "
-        f"{r['achieved_gflops']:.1f} GFLOP/s achieved; f32 matmul peak "
-        f"{r['matmul_peak_gflops']:.1f} GFLOP/s ({100 * r['fraction_of_peak']:.0f} % of it)",
+        f"{r['achieved_gflops']:.1f} GFLOP/s achieved; matmul peak f32 "
+        f"{r['matmul_peak_gflops']:.1f} GFLOP/s ({100 * r['fraction_of_f32_peak']:.0f} % of it), "
+        f"bf16 {r['matmul_peak_bf16_gflops']:.1f} GFLOP/s "
+        f"({100 * r['achieved_gflops'] / r['matmul_peak_bf16_gflops']:.0f} %)",
         f"peak RSS {r['peak_rss_mb']:.0f} MB",
         "padding efficiency (real / padded): "
         + ", ".join(
@@ -453,12 +488,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--layers", type=int, default=None, help="default: the workload's model")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--repeats", type=int, default=10, help="timed runs after a warm-up")
+    p.add_argument(
+        "--matmul-dtype",
+        choices=("float32", "bfloat16"),
+        default=None,
+        help="the model's matmul_dtype (default: the workload's config)",
+    )
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
     args = p.parse_args(argv)
     if args.batch_size < 1 or args.repeats < 1:
         raise SystemExit("error: --batch-size and --repeats must be >= 1")
     result = run(
-        args.workload, layers=args.layers, batch_size=args.batch_size, repeats=args.repeats
+        args.workload,
+        layers=args.layers,
+        batch_size=args.batch_size,
+        repeats=args.repeats,
+        matmul_dtype=args.matmul_dtype,
     )
     print(json.dumps(result) if args.json else format_report(result))
 

@@ -6,6 +6,7 @@ import pytest
 
 from hdgt_jax import benchmark
 from hdgt_jax.types import AgentType, EdgeType, collate
+from tests import graph_factory as gf
 
 
 def test_w_scene_has_the_reference_node_and_edge_counts_within_its_padding():
@@ -46,3 +47,16 @@ def test_padding_efficiency_counts_real_over_padded_slots():
 def test_unknown_workload_is_a_clear_error():
     with pytest.raises(ValueError, match="not W, synthetic or an existing config file"):
         benchmark.workload("nope.py")
+
+
+def test_train_step_flops_count_every_scanned_layer():
+    """XLA's cost analysis counts a scanned body once; the benchmark counts the unrolled
+    layers, so 4 layers (2 of them scanned) cost more than 3 and less than twice 3."""
+    config = benchmark.workload("synthetic").model_config.copy_and_resolve_references()
+    config.hidden, config.num_heads = 16, 2
+    batch = gf.random_batch([0, 1])
+    flops = {}
+    for layers in (3, 4):
+        config.num_layers = layers
+        flops[layers] = benchmark.train_step_flops(config, gf.Sizes().future, batch)
+    assert flops[3] < flops[4] < 2 * flops[3]

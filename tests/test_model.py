@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
-from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin
+from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin, layer_runs
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.model.layers import bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
@@ -427,3 +427,26 @@ def test_bfloat16_model_keeps_float32_parameters_and_stays_close_to_float32():
     assert np.all(np.isfinite(flat16))
     cosine = flat16 @ flat32 / (np.linalg.norm(flat16) * np.linalg.norm(flat32))
     assert cosine > 0.99, cosine
+
+
+def test_scanned_layers_equal_the_unrolled_layers_with_the_same_parameters():
+    """From 4 layers the equal middle layers are one nn.scan over stacked parameters; it
+    computes what the unrolled layers compute."""
+    kwargs = {**BASE, "num_layers": 4}
+    scanned, unrolled = HDGT(**kwargs), HDGT(**kwargs, scan_layers=False)
+    assert layer_runs(scanned.plans) == [(0, 2), (2, 3), (3, 4)]
+    graph = gf.random_graph(0, SIZES)
+    params = gf.random_params(unrolled, graph, seed=3)["params"]
+    stacked = {k: v for k, v in params.items() if k not in ("layer_0", "layer_1")}
+    stacked["layers_0_to_1"] = {
+        "layer": jax.tree.map(lambda a, b: jnp.stack([a, b]), params["layer_0"], params["layer_1"])
+    }
+    want_shapes = jax.eval_shape(scanned.init, jax.random.key(0), graph)["params"]
+    assert jax.tree.map(jnp.shape, want_shapes) == jax.tree.map(jnp.shape, stacked)
+    (traj, logits), state = jax.jit(functools.partial(scanned.apply, mutable="intermediates"))(
+        {"params": stacked}, graph
+    )
+    want_traj, want_logits = jax.jit(unrolled.apply)({"params": params}, graph)
+    assert_close(np.asarray(traj), np.asarray(want_traj), 1e-5)
+    assert_close(np.asarray(logits), np.asarray(want_logits), 1e-5)
+    assert len(state["intermediates"]["edges"]) == 5  # entering every layer, leaving the last

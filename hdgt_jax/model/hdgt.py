@@ -6,6 +6,9 @@ matmul has one row axis. Parameter tree: ``agent_encoder``, ``lane_encoder``,
 ``sign_encoder``, ``view_shift_{agent,lane,sign}``, ``layer_0`` .. ``layer_{L-1}`` (each
 holding only the updates that can reach the heads, ``HDGT.plans``: the last layer updates
 agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set per ``AgentType``).
+Consecutive layers with equal plans (from 4 layers: all but the last two) are one
+``nn.scan`` over stacked parameters, ``layers_{i}_to_{j}`` (leading axis: the layer), so
+that compile time barely grows with depth.
 
 Ablation switches (paper Sec. 4.5-4.6):
 
@@ -26,7 +29,9 @@ Ablation switches (paper Sec. 4.5-4.6):
 
 from __future__ import annotations
 
+import functools
 import warnings
+from typing import Any
 
 import chex
 import flax.linen as nn
@@ -139,6 +144,31 @@ def _relation_inputs(
     return RelationInputs(jnp.concatenate(masks, axis=1), pose, tuple(srcs))
 
 
+def layer_runs(plans: tuple[LayerPlan, ...]) -> list[tuple[int, int]]:
+    """[start, stop) ranges of consecutive layers with equal plans (one scanned module each
+    when longer than one layer)."""
+    runs = []
+    for i, plan in enumerate(plans):
+        if runs and plans[runs[-1][0]] == plan:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
+
+
+class _ScannedLayer(nn.Module):
+    """One ``HDGTLayer`` as an ``nn.scan`` body: carry (nodes, edges), broadcast inputs."""
+
+    layer: Any  # functools.partial of HDGTLayer without the plan
+    plan: LayerPlan
+    keep_edges: bool  # also output every layer's edges (for ``intermediates``)
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        nodes, edges = self.layer(self.plan, name="layer")(*carry, inputs)
+        return (nodes, edges), (edges if self.keep_edges else None)
+
+
 class HDGT(nn.Module):
     """Heterogeneous Driving Graph Transformer for one scene.
 
@@ -167,6 +197,9 @@ class HDGT(nn.Module):
         accumulation, results and parameters (``layers.bf16_matmul``). Encoder inputs,
         DeltaPoses, LayerNorms, softmaxes and the heads stay float32. Several times faster
         on CPUs with bfloat16 matrix units and on GPUs; accuracy in the README.
+      scan_layers: run consecutive layers with equal plans as one ``nn.scan`` (parameters
+        ``layers_{i}_to_{j}``, stacked); False unrolls them (``layer_{i}``): the same function,
+        compiled once per layer.
     """
 
     hidden: int = 128
@@ -183,6 +216,7 @@ class HDGT(nn.Module):
     mlp_ratio: int = 1
     allow_unreachable: bool = False
     matmul_dtype: str = "float32"
+    scan_layers: bool = True
 
     def __post_init__(self):
         if self.frame not in FRAMES:
@@ -288,20 +322,36 @@ class HDGT(nn.Module):
         # inspection: ``apply(..., mutable="intermediates")``; a no-op otherwise).
         self.sow("intermediates", "edges", edges)
 
-        for i, plan in enumerate(plans):
-            nodes, edges = HDGTLayer(
-                self.hidden,
-                self.num_heads,
-                self.aggregator,
-                relations,
-                self.heterogeneous,
-                plan,
-                self.edge_source,
-                self.mlp_ratio,
-                self.matmul_dtype,
-                name=f"layer_{i}",
-            )(nodes, edges, inputs)
-            self.sow("intermediates", "edges", edges)
+        layer = functools.partial(
+            HDGTLayer,
+            self.hidden,
+            self.num_heads,
+            self.aggregator,
+            relations,
+            self.heterogeneous,
+            edge_source=self.edge_source,
+            mlp_ratio=self.mlp_ratio,
+            matmul_dtype=self.matmul_dtype,
+        )
+        keep = self.is_mutable_collection("intermediates")
+        runs = layer_runs(plans) if self.scan_layers else [(i, i + 1) for i in range(len(plans))]
+        for start, stop in runs:
+            if stop - start == 1:
+                nodes, edges = layer(plans[start], name=f"layer_{start}")(nodes, edges, inputs)
+                self.sow("intermediates", "edges", edges)
+                continue
+            # Identical consecutive layers: one scanned body over stacked parameters, so
+            # compile time does not grow with depth.
+            scanned = nn.scan(
+                _ScannedLayer,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=nn.broadcast,
+                length=stop - start,
+            )(layer, plans[start], keep, name=f"layers_{start}_to_{stop - 1}")
+            (nodes, edges), per_layer = scanned((nodes, edges), inputs)
+            for i in range(stop - start if keep else 0):
+                self.sow("intermediates", "edges", jax.tree.map(lambda x, i=i: x[i], per_layer))
 
         agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
         traj, logits = TypedHeads(
