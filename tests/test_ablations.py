@@ -1,0 +1,205 @@
+"""The ablation sweep (``python -m hdgt_jax.experiments.ablations``): a budget-stopped tiny
+run and the constant-velocity baseline give reports with comparable numbers, a switch the
+config lacks is reported as unavailable, finished runs are skipped on a re-run and a crashed
+run is reported and retried.
+
+The trained variant of the smoke run is the MLP baseline: its runs take the same path as
+HDGT's (a process of its own, ``train_and_evaluate`` stopped by the budget, ``evaluate`` of
+the latest checkpoint) and compile in seconds, where a tiny HDGT's train step alone takes
+tens of seconds to compile on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+
+from configs import default, tiny
+from hdgt_jax import evaluation
+from hdgt_jax.experiments import ablations
+from tests.conftest import run_script
+
+_BUDGET_MINUTES = 0.05  # 3 s from the process start: spent before the first step compiles
+
+
+def _tiny_config():
+    config = tiny.get_config()
+    config.train.num_steps = 4
+    config.train.eval_every = 2
+    return config
+
+
+def _missing_switch() -> tuple[str, str]:
+    """(variant, field) of the first variant whose switch the config lacks (yet)."""
+    config = _tiny_config()
+    for variant in ablations.VARIANTS:
+        missing = [f for f in variant.overrides if not ablations.has_field(config, f)]
+        if missing:
+            return variant.name, missing[0]
+    raise AssertionError("every switch of the table exists: test a variant of a missing field")
+
+
+_UNAVAILABLE, _MISSING_FIELD = _missing_switch()
+_VARIANTS = ["constant_velocity", "mlp", _UNAVAILABLE]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory, subprocess_env):
+    """(workdir, output) of a one-seed sweep of the tiny config: the MLP stopped by its
+    budget, constant velocity, and a variant whose switch the config lacks."""
+    workdir = tmp_path_factory.mktemp("ablations") / "sweep"
+    proc = run_script(
+        "-m",
+        "hdgt_jax.experiments.ablations",
+        f"--workdir={workdir}",
+        "--config=configs/tiny.py",
+        "--config.train.num_steps=4",
+        "--config.train.eval_every=2",
+        f"--variants={','.join(_VARIANTS)}",
+        "--seeds=1",
+        f"--budget-minutes={_BUDGET_MINUTES}",
+        env=subprocess_env,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return workdir, proc.stdout
+
+
+def _finite(value) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
+def test_reports_hold_finite_numbers_on_the_same_targets(sweep):
+    workdir, _ = sweep
+    results = json.loads((workdir / "results.json").read_text())
+    by_name = {v["variant"]: v for v in results["variants"]}
+    assert list(by_name) == [_UNAVAILABLE, "mlp", "constant_velocity"]  # table order
+    targets = set()
+    for name in ("mlp", "constant_velocity"):
+        (run,) = by_name[name]["runs"]
+        assert run["status"] == "ok" and run["seed"] == 0
+        overall = run["metrics"]["overall"]
+        for key in ("minADE", "minFDE", "MR", "brier_minFDE"):
+            assert _finite(overall[key]), (name, key, overall[key])
+        assert run["metrics"]["vehicle"]["num_targets"] > 0  # per-type groups with targets
+        targets.add(overall["num_targets"])
+        summary = by_name[name]["summary"]["overall"]
+        assert summary["minADE"] == {"mean": overall["minADE"], "std": 0.0, "n": 1}
+    assert len(targets) == 1 and targets.pop() > 0
+    table = (workdir / "results.md").read_text()
+    for name in ("mlp", "constant_velocity"):
+        row = next(line for line in table.splitlines() if line.startswith(f"| {name} |"))
+        minade = by_name[name]["runs"][0]["metrics"]["overall"]["minADE"]
+        assert f"{minade:.3f}" in row
+    png = (workdir / "val_curves.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and len(png) > 5000
+
+
+def test_the_budget_stops_training_and_the_checkpoint_is_evaluated(sweep):
+    workdir, _ = sweep
+    run = json.loads((workdir / "runs" / "mlp" / "seed_0" / "run.json").read_text())
+    assert run["stop_reason"] == "budget"
+    # The signal came while the first step compiled: the loop stops after that step.
+    assert 1 <= run["steps"] < run["total_steps"] == 4
+    assert run["wall_clock_s"] >= 60 * _BUDGET_MINUTES
+    evaluated = json.loads(
+        (workdir / "runs" / "mlp" / "seed_0" / "eval" / "val_latest.json").read_text()
+    )
+    assert evaluated["step"] == run["steps"]
+    assert run["metrics"]["overall"]["minADE"] == evaluated["minADE"]
+    assert run["curve"][-1] == [run["steps"], evaluated["minADE"]]
+    trained = json.loads((workdir / "runs" / "mlp" / "seed_0" / "config.json").read_text())
+    assert trained["model"]["name"] == "mlp"
+    assert trained["model"]["num_modes"] == tiny.get_config().model.num_modes  # the HDGTs' K
+    assert trained["data"]["cache_dir"] == str(workdir / "cache")  # graphs built once
+
+
+def test_a_missing_switch_is_reported_unavailable(sweep):
+    workdir, out = sweep
+    results = json.loads((workdir / "results.json").read_text())
+    (entry,) = [v for v in results["variants"] if v["variant"] == _UNAVAILABLE]
+    reason = f"unavailable: config has no field {_MISSING_FIELD}"
+    assert (entry["status"], entry["reason"], entry["runs"]) == ("unavailable", reason, [])
+    assert f"{_UNAVAILABLE}: {reason}" in out
+    assert reason in (workdir / "results.md").read_text()
+    assert not (workdir / "runs" / _UNAVAILABLE).exists()
+
+
+def test_a_rerun_skips_finished_runs_and_refuses_other_settings(sweep, capsys):
+    workdir, _ = sweep
+    record = workdir / "runs" / "mlp" / "seed_0" / "run.json"
+    before = (record.stat().st_mtime_ns, record.read_text())
+    ablations.run_sweep(
+        str(workdir), _tiny_config(), seeds=1, budget_minutes=_BUDGET_MINUTES, variants=_VARIANTS
+    )
+    assert "mlp seed 0: done before, skipped" in capsys.readouterr().out
+    assert (record.stat().st_mtime_ns, record.read_text()) == before
+    with pytest.raises(ValueError, match="budget: 0.05 min -> 0.1 min"):
+        ablations.run_sweep(
+            str(workdir), _tiny_config(), seeds=1, budget_minutes=0.1, variants=_VARIANTS
+        )
+    other = _tiny_config()
+    other.model.hidden = 8
+    with pytest.raises(ValueError, match="model.hidden: 16 -> 8"):
+        ablations.run_sweep(
+            str(workdir), other, seeds=1, budget_minutes=_BUDGET_MINUTES, variants=_VARIANTS
+        )
+
+
+def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
+    tmp_path, monkeypatch, capsys
+):
+    workdir = tmp_path / "sweep"
+    leftover = workdir / "runs" / "constant_velocity" / "seed_0" / "eval" / "partial.json"
+    leftover.parent.mkdir(parents=True)
+    leftover.write_text("{")  # a run the sweep was interrupted in: started afresh
+    real = evaluation.evaluate
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(evaluation, "evaluate", broken)
+    results = ablations.run_sweep(
+        str(workdir), _tiny_config(), seeds=1, budget_minutes=1, variants=["constant_velocity"]
+    )
+    (run,) = results["variants"][0]["runs"]
+    assert run["status"] == "crashed" and "disk on fire" in run["error"]
+    assert "unfinished run (the sweep was interrupted)" in capsys.readouterr().out
+    assert not leftover.exists()
+    assert results["variants"][0]["summary"] == {}
+    table = (workdir / "results.md").read_text()
+    assert "| constant_velocity | " in table and "0 (1 crashed)" in table
+    assert "## Crashed runs" in table and "disk on fire" in table
+    monkeypatch.setattr(evaluation, "evaluate", real)
+    results = ablations.run_sweep(
+        str(workdir), _tiny_config(), seeds=1, budget_minutes=1, variants=["constant_velocity"]
+    )
+    assert "crashed before" in capsys.readouterr().out
+    (run,) = results["variants"][0]["runs"]
+    assert run["status"] == "ok" and _finite(run["metrics"]["overall"]["minADE"])
+
+
+def test_the_default_budget_fits_the_whole_table_into_90_minutes():
+    config = default.get_config()
+    seeds = [0, 1]
+    planned = ablations.plan(config, seeds, "cache")
+    by_name = {p.variant.name: p for p in planned}
+    assert list(by_name) == [v.name for v in ablations.VARIANTS]
+    for p in planned:
+        if p.unavailable:  # declared, not faked: the field is really missing
+            missing = [f for f in p.variant.overrides if not ablations.has_field(config, f)]
+            assert p.unavailable == f"config has no field {missing[0]}" and not p.configs
+    assert by_name["layers_3"].same_as == "full"  # the default has 3 layers: no second copy
+    assert by_name["layers_1"].configs[1].model.num_layers == 1
+    assert by_name["mlp"].configs[0].model.name == "mlp"
+    assert by_name["mlp"].configs[0].model.num_modes == config.model.num_modes
+    assert [c.seed for c in by_name["gcn"].configs.values()] == seeds
+    budget = ablations.default_budget_s(planned, len(seeds))
+    runs = len(ablations.trained(planned)) * len(seeds)
+    assert runs >= 2 * 9  # 8 HDGT variants (layers_3 is full) and the MLP, two seeds each
+    assert 60 <= budget and ablations.estimate_minutes(planned, len(seeds), budget) <= 90
+    with pytest.raises(ValueError, match="unknown variant"):
+        ablations.select(planned, ["full", "nope"])
+    assert os.path.exists(os.path.join(ablations.REPO, "configs", "default.py"))
