@@ -12,6 +12,7 @@ import dataclasses
 import functools
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,7 +24,7 @@ from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
 from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin, layer_runs
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
-from hdgt_jax.model.layers import bf16_matmul
+from hdgt_jax.model.layers import Dense, bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -450,3 +451,17 @@ def test_scanned_layers_equal_the_unrolled_layers_with_the_same_parameters():
     assert_close(np.asarray(traj), np.asarray(want_traj), 1e-5)
     assert_close(np.asarray(logits), np.asarray(want_logits), 1e-5)
     assert len(state["intermediates"]["edges"]) == 5  # entering every layer, leaving the last
+
+
+@pytest.mark.parametrize("width", [3, 4, 5, 24])
+def test_dense_equals_flax_dense_with_the_same_parameters(width):
+    """layers.Dense (rows merged into one axis; broadcast products for <= 4 inputs) is
+    nn.Dense: same parameter tree and initialisation, same outputs."""
+    x = jax.random.normal(jax.random.key(0), (5, 7, width))
+    ours, flax_dense = Dense(6), nn.Dense(6)
+    params = ours.init(jax.random.key(1), x)
+    reference = flax_dense.init(jax.random.key(1), x)
+    chex.assert_trees_all_equal(params, reference)
+    np.testing.assert_allclose(
+        ours.apply(params, x), flax_dense.apply(params, x), rtol=1e-6, atol=1e-6
+    )
