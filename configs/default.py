@@ -103,6 +103,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.keep_checkpoints = 3
     config.train.num_eval_plot_scenes = 3
     config.train.prefetch = 2  # batches prepared ahead by the background thread
+    # Input pipeline (grain): threads per process that read and decode batches ahead, and
+    # worker processes that do it instead of this one (0: none; the batches are the same).
+    config.train.loader_threads = 2
+    config.train.loader_workers = 0
     config.train.agent_drop_rate = 0.1  # agent-drop augmentation (non-target agents)
     config.train.cls_weight = 0.1  # weight of the mode-classification loss
     config.train.miss_threshold_m = 2.0  # miss rate: final displacement above this

@@ -30,7 +30,7 @@ from jax.experimental import multihost_utils
 from hdgt_jax import evaluation, run_config, training, viz
 from hdgt_jax import metrics as metrics_lib
 from hdgt_jax.checkpoints import Checkpoints
-from hdgt_jax.data import pipeline
+from hdgt_jax.data import input_pipeline, pipeline
 from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.logging_utils import MetricWriter, plot_curves
 from hdgt_jax.types import Batch
@@ -106,11 +106,13 @@ def _train(
     )
     init_rng, train_rng = jax.random.split(jax.random.key(config.seed))
     sample = train_split.batch(np.arange(min(len(train_split), config.train.batch_size)))
-    start_step = 0
+    start_step, data_state = 0, None
     if resuming:
         abstract = training.abstract_train_state(model, sample, tx, mesh)
         state, extra, start_step = ckpts.restore_newest_intact(abstract)
         train_rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"], jnp.uint32))
+        # Checkpoints written before the input pipeline kept its state resume by step.
+        data_state = extra.get("data_iterator")
         print(
             f"resumed from {ckpts.directory} at step {start_step} "
             f"(epoch {extra['epoch']}, batch {extra['index_in_epoch']})"
@@ -154,7 +156,7 @@ def _train(
         stop=stop,
     )
     try:
-        return loop.run(state, train_step, train_split, start_step)
+        return loop.run(state, train_step, train_split, start_step, data_state)
     finally:
         writer.close()
 
@@ -178,18 +180,15 @@ class _Loop:
     stop: _StopSignals
 
     def run(
-        self, state: Any, train_step: Any, train_split: pipeline.CachedSplit, start_step: int
+        self,
+        state: Any,
+        train_step: Any,
+        train_split: pipeline.CachedSplit,
+        start_step: int,
+        data_state: Mapping[str, Any] | None = None,
     ) -> Any:
         train = self.config.train
         total = self.sched.total_steps
-        batches = pipeline.train_batches(
-            train_split,
-            train.batch_size,
-            seed=self.config.seed,
-            start_step=start_step,
-            process_index=jax.process_index(),
-            process_count=jax.process_count(),
-        )
         unchecked: list[tuple[int, Any]] = []  # device metrics not yet checked on the host
         window = _Window()  # host metrics since the last log row
         tic, timed_steps = time.perf_counter(), 0
@@ -200,8 +199,21 @@ class _Loop:
             disable=not self.chief,
             dynamic_ncols=True,
         )
-        transform = lambda item: (item[0], self._to_device(item[0], item[1]))
-        feed = pipeline.Prefetcher(batches, size=train.prefetch, transform=transform)
+        # Batches are read by grain (threads or worker processes) and copied to the devices
+        # in its prefetch thread; the iterator's state goes into every checkpoint.
+        feed = input_pipeline.train_iterator(
+            train_split,
+            train.batch_size,
+            seed=self.config.seed,
+            start_step=start_step,
+            state=data_state,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+            workers=train.get("loader_workers", 0),
+            threads=train.get("loader_threads", 2),
+            prefetch=train.prefetch,
+            transform=lambda item: (item[0], self._to_device(item[0], item[1])),
+        )
         stop = self.stop
         every_s = 60.0 * train.get("checkpoint_every_minutes", 0.0)
         last_save = time.monotonic()
@@ -253,7 +265,7 @@ class _Loop:
                 if row:
                     self.writer.write(step, evaluation.without_empty_groups(row))
                 if save or val is not None:
-                    self._save(state, step, val, periodic=save)
+                    self._save(state, step, val, feed.get_state(), periodic=save)
                     last_save = time.monotonic()
                 if evaluate and self.chief:
                     plot_curves(
@@ -339,14 +351,24 @@ class _Loop:
                 title=f"{scene_id} (val) at step {step}",
             )
 
-    def _save(self, state: Any, step: int, val: dict[str, Any] | None, *, periodic: bool) -> None:
-        """A periodic checkpoint (if ``periodic``) and a best one (if ``val`` improves)."""
+    def _save(
+        self,
+        state: Any,
+        step: int,
+        val: dict[str, Any] | None,
+        data_state: dict[str, Any],
+        *,
+        periodic: bool,
+    ) -> None:
+        """A periodic checkpoint (if ``periodic``) and a best one (if ``val`` improves);
+        ``data_state`` is the input pipeline's state after the batch of ``step``."""
         epoch, index = divmod(step, self.sched.steps_per_epoch)
         extra = {
             "step": step,
             "epoch": epoch,
             "index_in_epoch": index,
             "rng": np.asarray(jax.random.key_data(self.train_rng)).tolist(),
+            "data_iterator": data_state,
             "val": evaluation.json_safe(val),
         }
         if periodic and step not in self.ckpts.periodic.all_steps():

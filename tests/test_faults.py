@@ -206,25 +206,33 @@ def test_a_damaged_cache_is_named_and_rebuilt(tmp_path, damage):
     first = pipeline.preprocess(
         source, cfg, str(tmp_path), split="val", shard_size=2, progress=False
     )
-    shard = Path(first.directory) / "shard_00001.npz"
+    written = dict(first.arrays)  # read now: the rebuild below replaces the same files
+    shard = Path(first.directory) / "shard_00001.array_record"
     if damage == "truncate":
         shard.write_bytes(shard.read_bytes()[:-100])
     elif damage == "flip":
         data = bytearray(shard.read_bytes())
-        data[len(data) // 2] ^= 0xFF
+        data[200] ^= 0xFF  # inside the first scene record (the file ends in padding)
         shard.write_bytes(bytes(data))
     else:
         manifest = Path(first.directory) / pipeline.MANIFEST
         manifest.write_text(manifest.read_text()[:50])
-    culprit = pipeline.MANIFEST if damage == "manifest" else "shard_00001.npz"
+    culprit = pipeline.MANIFEST if damage == "manifest" else "shard_00001.array_record"
     with pytest.raises(pipeline.DamagedCacheError, match=culprit):
         pipeline.load_cache(first.directory)
+    if damage == "flip":
+        # Opened without the SHA-256 pass, the damaged scene is still caught when read.
+        unverified = pipeline.load_cache(first.directory, verify=False)
+        unverified.scene(0)  # shard 0 is intact
+        with pytest.raises(pipeline.DamagedCacheError, match=f"{culprit}: record"):
+            unverified.batch(np.array([2, 3]))
     messages: list[str] = []
     again = pipeline.preprocess(
         source, cfg, str(tmp_path), split="val", shard_size=2, progress=False, log=messages.append
     )
     assert any(culprit in m and "rebuilding" in m for m in messages), messages
-    for key, value in first.arrays.items():
+    assert again.directory == first.directory
+    for key, value in written.items():
         np.testing.assert_array_equal(again.arrays[key], value, err_msg=key)
 
 

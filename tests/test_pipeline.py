@@ -1,8 +1,11 @@
-"""Data pipeline: dataset dispatch errors, the preprocessing cache, epoch order, prefetching."""
+"""Data pipeline: dataset dispatch errors, the ArrayRecord cache (records, shards, retries),
+the grain training batches (epoch order, resume, process slices, worker processes),
+prefetching."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import threading
 
@@ -10,8 +13,8 @@ import jax
 import numpy as np
 import pytest
 
+from hdgt_jax.data import cache_format, input_pipeline, pipeline
 from hdgt_jax.data import graph as graph_lib
-from hdgt_jax.data import pipeline
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from tests.scene_factory import random_scene
@@ -59,7 +62,7 @@ def test_cache_matches_direct_graph_building_and_reports_truncation(cached):
     split, _, messages = cached
     assert len(split) == 7
     files = sorted(os.listdir(split.directory))
-    assert files == ["manifest.json", "shard_00000.npz", "shard_00001.npz", "shard_00002.npz"]
+    assert files == ["manifest.json"] + [f"shard_0000{i}.array_record" for i in range(3)]
     source = RandomSource(7)
     expected = [build_graph(source[i], GRAPH, scene_index=i) for i in range(7)]
     assert split.scene_ids == tuple(source[i].scene_id for i in range(7))
@@ -137,52 +140,87 @@ def test_padding_rows_carry_no_targets(cached):
     np.testing.assert_array_equal(batch.agent_hist[1], split.arrays["agent_hist"][0])
 
 
-@pytest.mark.parametrize("num_scenes,batch_size", [(10, 4), (8, 4), (3, 5)])
-def test_each_epoch_covers_every_scene_once_in_a_seeded_order(num_scenes, batch_size):
-    orders = [pipeline.epoch_order(num_scenes, batch_size, epoch=e, seed=3) for e in range(3)]
-    for order in orders:
-        assert order.shape == (pipeline.steps_per_epoch(num_scenes, batch_size), batch_size)
-        real = order[order >= 0]
-        assert sorted(real.tolist()) == list(range(num_scenes))
-        # Padding only at the end of the epoch.
-        assert (order.reshape(-1)[num_scenes:] == -1).all()
-    np.testing.assert_array_equal(
-        orders[1], pipeline.epoch_order(num_scenes, batch_size, epoch=1, seed=3)
-    )
-    assert not np.array_equal(
-        orders[1], pipeline.epoch_order(num_scenes, batch_size, epoch=1, seed=4)
-    )
-    if num_scenes > 3:
-        assert not np.array_equal(orders[0], orders[1])
+def _steps(split, batch_size, num, **kwargs):
+    with input_pipeline.train_iterator(split, batch_size, **kwargs) as batches:
+        return [(step, batch.scene_index) for step, batch in (next(batches) for _ in range(num))]
 
 
-def test_train_batches_resume_at_any_step(cached):
+@pytest.mark.parametrize("batch_size", [3, 7, 5])
+def test_each_epoch_covers_every_scene_once_in_a_seeded_order(cached, batch_size):
+    split, _, _ = cached  # 7 scenes
+    per_epoch = pipeline.steps_per_epoch(7, batch_size)
+    run = _steps(split, batch_size, 3 * per_epoch, seed=3)
+    assert [s for s, _ in run] == list(range(3 * per_epoch))
+    epochs = [
+        np.concatenate([i for _, i in run[e * per_epoch : (e + 1) * per_epoch]]) for e in range(3)
+    ]
+    for order in epochs:
+        assert sorted(order[order >= 0].tolist()) == list(range(7))
+        assert (order[7:] == -1).all()  # padding only at the end of the epoch
+    assert not np.array_equal(epochs[0], epochs[1])
+    again = _steps(split, batch_size, 3 * per_epoch, seed=3)
+    np.testing.assert_array_equal(np.concatenate([i for _, i in again]), np.concatenate(epochs))
+    other = _steps(split, batch_size, per_epoch, seed=4)
+    assert not np.array_equal(np.concatenate([i for _, i in other]), epochs[0])
+
+
+def test_a_saved_iterator_state_resumes_with_exactly_the_next_batch(cached):
     split, _, _ = cached
-    full = pipeline.train_batches(split, 3, seed=5)
-    run = [next(full) for _ in range(9)]  # 3 batches per epoch: three epochs
-    assert [s for s, _ in run] == list(range(9))
+    run = _steps(split, 3, 9, seed=5)  # 3 batches per epoch: three epochs
     for start in (1, 3, 7):
-        resumed = pipeline.train_batches(split, 3, seed=5, start_step=start)
-        for step, batch in run[start:]:
-            got_step, got = next(resumed)
-            assert got_step == step
-            np.testing.assert_array_equal(got.scene_index, batch.scene_index)
-    epoch0 = np.concatenate([b.scene_index for _, b in run[:3]])
-    assert sorted(epoch0[epoch0 >= 0].tolist()) == list(range(7))
+        with input_pipeline.train_iterator(split, 3, seed=5) as batches:
+            for _ in range(start):
+                next(batches)
+            state = json.loads(json.dumps(batches.get_state()))  # as a checkpoint keeps it
+        with input_pipeline.train_iterator(
+            split, 3, seed=5, start_step=start, state=state
+        ) as resumed:
+            for step, indices in run[start:]:
+                got_step, got = next(resumed)
+                assert got_step == step
+                np.testing.assert_array_equal(got.scene_index, indices)
+    # Without a state (an older checkpoint) the step alone decides the position.
+    assert _steps(split, 3, 2, seed=5, start_step=4)[1][0] == 5
+    np.testing.assert_array_equal(_steps(split, 3, 1, seed=5, start_step=4)[0][1], run[4][1])
+    with pytest.raises(ValueError, match="resumes at step 7, the checkpoint is of step 4"):
+        input_pipeline.train_iterator(split, 3, seed=5, start_step=4, state=state)
 
 
 def test_process_slices_tile_the_global_batch(cached):
     split, _, _ = cached
-    global_batch = next(pipeline.train_batches(split, 4, seed=0))[1]
-    parts = [
-        next(pipeline.train_batches(split, 4, seed=0, process_index=p, process_count=2))[1]
-        for p in range(2)
-    ]
-    np.testing.assert_array_equal(
-        np.concatenate([p.scene_index for p in parts]), global_batch.scene_index
-    )
+    global_batch = _steps(split, 4, 2, seed=0)
+    parts = [_steps(split, 4, 2, seed=0, process_index=p, process_count=2) for p in range(2)]
+    for step in range(2):
+        np.testing.assert_array_equal(
+            np.concatenate([p[step][1] for p in parts]), global_batch[step][1]
+        )
     with pytest.raises(ValueError, match="batch size 3 must be a positive multiple of the 2"):
-        next(pipeline.train_batches(split, 3, seed=0, process_count=2))
+        input_pipeline.train_iterator(split, 3, seed=0, process_count=2)
+
+
+def test_loader_worker_processes_give_the_same_batches_and_resume(cached):
+    split, _, _ = cached
+    want = _steps(split, 3, 6, seed=1)
+    with input_pipeline.train_iterator(split, 3, seed=1, workers=1) as batches:
+        got = [next(batches) for _ in range(3)]
+        state = json.loads(json.dumps(batches.get_state()))
+    for (step, batch), (want_step, indices) in zip(got, want, strict=False):
+        assert step == want_step
+        np.testing.assert_array_equal(batch.scene_index, indices)
+    jax.tree.map(np.testing.assert_array_equal, got[2][1], split.batch(want[2][1]))
+    with input_pipeline.train_iterator(
+        split, 3, seed=1, workers=1, start_step=3, state=state
+    ) as resumed:
+        got = [next(resumed) for _ in range(2)]
+        later = json.loads(json.dumps(resumed.get_state()))
+    for (step, batch), (want_step, indices) in zip(got, want[3:], strict=False):
+        assert step == want_step
+        np.testing.assert_array_equal(batch.scene_index, indices)
+    # Resumed without workers (grain's state is of another pipeline): the step decides.
+    with input_pipeline.train_iterator(split, 3, seed=1, start_step=5, state=later) as resumed:
+        step, batch = next(resumed)
+    assert step == 5
+    np.testing.assert_array_equal(batch.scene_index, want[5][1])
 
 
 def test_eval_batches_one_ordered_pass(cached):
@@ -262,22 +300,6 @@ def test_synthetic_source_checks_its_arguments():
     assert source.describe()["generator"]["max_agents"] == 5
 
 
-def test_worker_processes_build_the_same_cache(cached, tmp_path):
-    split, _, _ = cached
-    parallel = pipeline.preprocess(
-        RandomSource(7),
-        GRAPH,
-        str(tmp_path),
-        split="train",
-        shard_size=3,
-        num_workers=2,
-        progress=False,
-        log=lambda _: None,
-    )
-    assert parallel.scene_ids == split.scene_ids and parallel.truncation == split.truncation
-    jax.tree.map(np.testing.assert_array_equal, dict(parallel.arrays), dict(split.arrays))
-
-
 @dataclasses.dataclass(frozen=True)
 class PartlyBadSource(RandomSource):
     """Scene 1 raises like a loader on a damaged file; every scene carries loader meta."""
@@ -322,3 +344,110 @@ def test_a_bad_scene_is_skipped_and_counted_unless_strict(tmp_path):
             progress=False,
         )
     assert not os.listdir(tmp_path / "strict")  # nothing half-written left behind
+
+
+def _scene_arrays(seed: int) -> dict[str, np.ndarray]:
+    arrays = pipeline.graph_to_arrays(build_graph(random_scene(seed, num_agents=8), GRAPH))
+    del arrays["scene_index"]
+    return arrays
+
+
+def test_records_decode_to_the_same_arrays_and_keep_real_edge_slots_only():
+    arrays = _scene_arrays(3)
+    schema = cache_format.schema_of(arrays)
+    record = cache_format.encode(arrays, schema)
+    back = cache_format.decode(record, schema)
+    assert set(back) == set(arrays)
+    for key, value in arrays.items():
+        assert back[key].dtype == value.dtype and back[key].shape == value.shape, key
+        np.testing.assert_array_equal(back[key], value, err_msg=key)
+    dense = sum(v.nbytes for v in arrays.values())
+    assert len(record) < 0.8 * dense
+    # An edge set whose padded slots differ is stored densely, still exactly.
+    odd = dict(arrays)
+    src = odd["edges/lane2agent/src"].copy()
+    src[~odd["edges/lane2agent/mask"]] = np.arange(int((~odd["edges/lane2agent/mask"]).sum()))
+    odd["edges/lane2agent/src"] = src
+    np.testing.assert_array_equal(
+        cache_format.decode(cache_format.encode(odd, schema), schema)["edges/lane2agent/src"], src
+    )
+    damaged = bytearray(record)
+    damaged[len(record) // 2] ^= 1
+    with pytest.raises(cache_format.RecordError, match="checksum mismatch"):
+        cache_format.decode(bytes(damaged), schema)
+    with pytest.raises(ValueError, match="agent_hist is <f8"):
+        cache_format.encode({**arrays, "agent_hist": arrays["agent_hist"].astype(float)}, schema)
+
+
+def test_the_manifest_keeps_padding_coverage(cached):
+    split, _, _ = cached
+    source = RandomSource(7)
+    graphs = [build_graph(source[i], GRAPH) for i in range(7)]
+    agents = [int(g.agent_mask.sum()) for g in graphs]
+    assert split.coverage["agents"] == {"capacity": 6, "total": sum(agents), "max": max(agents)}
+    lane2agent = split.coverage["lane2agent"]
+    masks = [np.asarray(g.edges["lane2agent"].mask) for g in graphs]
+    assert lane2agent["total"] == sum(int(m.sum()) for m in masks)
+    assert lane2agent["max_in"] == max(int(m.sum(-1).max()) for m in masks)
+    assert lane2agent["cap_in"] == GRAPH.max_in_edges["lane2agent"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FlakySource(RandomSource):
+    """Scene 4 fails with an OSError (a lost file server) the first ``failures`` times it is
+    read; the count lives in a file, so it holds across worker processes."""
+
+    counter: str = ""
+    failures: int = 1
+
+    def __getitem__(self, index: int):
+        if index == 4:
+            with open(self.counter, "a+") as f:
+                f.seek(0)
+                seen = len(f.read())
+                f.write("x")
+            if seen < self.failures:
+                raise OSError(f"file server lost reading scene {index}")
+        return super().__getitem__(index)
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_path, num_workers):
+    split, _, _ = cached
+    messages = []
+    flaky = FlakySource(7, counter=str(tmp_path / "count"))
+    again = pipeline.preprocess(
+        flaky,
+        GRAPH,
+        str(tmp_path / "cache"),
+        split="train",
+        shard_size=3,
+        num_workers=num_workers,
+        progress=False,
+        log=messages.append,
+    )
+    assert any("shard 1 (scenes 3-5) failed (OSError: file server lost" in m for m in messages)
+    assert again.scene_ids == split.scene_ids and again.truncation == split.truncation
+    assert not again.failed
+    jax.tree.map(np.testing.assert_array_equal, dict(again.arrays), dict(split.arrays))
+    shards = []
+    for directory in (again.directory, split.directory):
+        with open(os.path.join(directory, pipeline.MANIFEST)) as f:
+            shards.append(json.load(f)["shards"])
+    assert shards[0] == shards[1]  # the same bytes, wherever and however often built
+
+
+def test_a_shard_that_keeps_failing_is_named(tmp_path):
+    broken = FlakySource(7, counter=str(tmp_path / "count"), failures=5)
+    with pytest.raises(RuntimeError, match=r"shard 1 \(scenes 3-5\) failed 3 times; last error"):
+        pipeline.preprocess(
+            broken,
+            GRAPH,
+            str(tmp_path / "cache"),
+            split="train",
+            shard_size=3,
+            retries=2,
+            progress=False,
+            log=lambda _: None,
+        )
+    assert os.listdir(tmp_path / "cache") == []

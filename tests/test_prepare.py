@@ -1,18 +1,23 @@
-"""The prepare CLI: a split is preprocessed into the cache training reads, with a summary."""
+"""The prepare CLI: a split is preprocessed into the cache training reads, with a summary, by
+the local runner or Apache Beam (DirectRunner)."""
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+from configs import tiny
 from configs import waymo as waymo_config
 from hdgt_jax import run_config
 from hdgt_jax.data.prepare import prepare
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = REPO.parent / "shared" / "fixtures"
 
 
 @pytest.mark.skipif(not FIXTURES.is_dir(), reason=f"the fixture folder {FIXTURES} is missing")
@@ -41,3 +46,44 @@ def test_prepare_needs_somewhere_to_write():
     config = waymo_config.get_config()
     with pytest.raises(ValueError, match="--workdir or --config.data.cache_dir"):
         prepare(config, "", ["train"])
+
+
+def test_the_beam_runner_writes_the_cache_the_local_runner_writes(tmp_path, subprocess_env):
+    """``--runner beam`` (Beam's DirectRunner, from the command line) and the local runner
+    give the same shards, byte for byte, and the same manifest."""
+    local = tmp_path / "local"
+    (summary,) = prepare(tiny.get_config(), str(local), ["val"], progress=False, num_workers=0)
+    beam = tmp_path / "beam"
+    args = ("--config=configs/tiny.py", f"--workdir={beam}", "--split=val", "--runner=beam")
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hdgt_jax.data.prepare",
+            *args,
+            "--num-workers=0",
+            "--beam-args=--runner=DirectRunner --direct_num_workers=1",
+        ],
+        cwd=REPO,
+        env=subprocess_env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    beam_summary = json.loads(result.stdout.strip().splitlines()[-1])
+    name = os.path.basename(summary["cache"])
+    assert beam_summary == {**summary, "cache": str(beam / "cache" / name)}
+    assert summary["padding"]["agents"]["capacity"] == tiny.get_config().data.max_agents
+    files = sorted(os.listdir(local / "cache" / name))
+    assert files == sorted(os.listdir(beam / "cache" / name))
+    assert files[0] == "manifest.json" and files[1].endswith(".array_record")
+    for file in files:
+        assert (local / "cache" / name / file).read_bytes() == (
+            beam / "cache" / name / file
+        ).read_bytes(), file
+
+
+def test_an_unknown_runner_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="preprocessing runner 'spark': expected 'local' or"):
+        prepare(tiny.get_config(), str(tmp_path), ["val"], runner="spark", progress=False)
