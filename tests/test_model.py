@@ -455,7 +455,7 @@ def test_scanned_layers_equal_the_unrolled_layers_with_the_same_parameters():
 
 @pytest.mark.parametrize("width", [3, 4, 5, 24])
 def test_dense_equals_flax_dense_with_the_same_parameters(width):
-    """layers.Dense (rows merged into one axis; broadcast products for <= 4 inputs) is
+    """layers.Dense (rows merged into one axis) is
     nn.Dense: same parameter tree and initialisation, same outputs."""
     x = jax.random.normal(jax.random.key(0), (5, 7, width))
     ours, flax_dense = Dense(6), nn.Dense(6)

@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 
 MATMUL_DTYPES = ("float32", "bfloat16")
-_OUTER_PRODUCT_MAX = 4  # inputs up to this wide: broadcast products, not a matmul
 
 
 @jax.custom_vjp
@@ -66,9 +65,7 @@ class Dense(nn.Dense):
     def __call__(self, inputs: chex.Array) -> chex.Array:
         lead = inputs.shape[:-1]
         x = inputs.reshape(-1, inputs.shape[-1])
-        if x.shape[-1] <= _OUTER_PRODUCT_MAX:
-            out = self._outer_products(x)
-        elif self.matmul_dtype == "float32":
+        if self.matmul_dtype == "float32":
             out = super().__call__(x)
         elif self.matmul_dtype == "bfloat16":
             kernel = self.param(
@@ -82,18 +79,6 @@ class Dense(nn.Dense):
                 f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
             )
         return out.reshape(*lead, self.features)
-
-    def _outer_products(self, x: chex.Array) -> chex.Array:
-        """A few inputs (a DeltaPose, a point's x, y, tangent): a sum of broadcast products
-        that XLA fuses into its consumer, instead of a matmul with a 4-long contraction
-        that writes a [rows, features] result first. Float32, same parameters."""
-        kernel = self.param(
-            "kernel", self.kernel_init, (x.shape[-1], self.features), self.param_dtype
-        )
-        out = sum(x[:, j, None] * kernel[j] for j in range(x.shape[-1]))
-        if self.use_bias:
-            out = out + self.param("bias", self.bias_init, (self.features,), self.param_dtype)
-        return out
 
 
 class MLP(nn.Module):
