@@ -90,11 +90,15 @@ def _config_model(name: str) -> dict:
 
 
 def _distinct_config_models() -> list[str]:
-    """One name per distinct model section (config files that share a model share a probe),
-    named after every file that uses it, e.g. ``config:argoverse2+waymo``."""
+    """One name per distinct HDGT model section (config files that share a model share a
+    probe), named after every file that uses it, e.g. ``config:argoverse2+waymo``. Configs of
+    other models (``model.name``, e.g. the map-free MLP baseline) are not HDGT's inputs."""
     groups: dict[str, list[str]] = {}
     for name in CONFIG_FILES:
-        groups.setdefault(repr(sorted(_config_model(name).items())), []).append(name)
+        model = _config_model(name)
+        if model.get("name", "hdgt") != "hdgt":
+            continue
+        groups.setdefault(repr(sorted(model.items())), []).append(name)
     return ["config:" + "+".join(names) for names in groups.values()]
 
 
