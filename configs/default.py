@@ -55,6 +55,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.radius_buffer_m = ml_collections.ConfigDict(
         dict(vehicle=30.0, pedestrian=10.0, cyclist=20.0, other=10.0)
     )
+    # False: the fully connected ablation (nearest nodes up to the same caps, no radius or
+    # lane topology; pair with model.merge_lane_edges=True). See GraphConfig.semantic_edges.
+    config.data.semantic_edges = True
 
     # HDGT constructor arguments (num_future comes from the data).
     config.model = ml_collections.ConfigDict()

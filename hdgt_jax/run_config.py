@@ -85,6 +85,8 @@ def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: 
         num_future=num_future,
         max_in_edges={name: int(v) for name, v in data.max_in_edges.items()},
         radius_buffer_m=buffers,
+        # A run saved before the switch existed built semantic edges.
+        semantic_edges=data.get("semantic_edges", True),
     )
 
 

@@ -4,6 +4,7 @@ lane splitting, interpolation."""
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 
 import chex
 import numpy as np
@@ -672,3 +673,179 @@ def test_the_first_bad_lane_and_sign_are_named_when_several_are_bad():
     signs[2] = dataclasses.replace(signs[2], points=np.full((3, 2), np.nan))
     with pytest.raises(ValueError, match=rf"signs\[{signs[0].id}\]\.sign_type"):
         dataclasses.replace(s, signs=tuple(signs)).validate()
+
+
+# ----------------------------------------------------------------------------------------
+# semantic_edges=False: the fully connected ablation within the same caps
+# ----------------------------------------------------------------------------------------
+
+_LANE_SETS = ("lane_next", "lane_prev", "lane_left", "lane_right")
+_INTERACTION = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+_INTERACTION = _INTERACTION / "interaction"
+
+
+def _fully_connected(cfg: GraphConfig) -> GraphConfig:
+    return dataclasses.replace(cfg, semantic_edges=False)
+
+
+def _fixture_scene() -> Scene:
+    """The real AV2 scene of the INTERACTION-layout fixture (32 agents, 71 lanes, 51 signs)."""
+    from hdgt_jax.data import interaction
+
+    csv, osm = _INTERACTION / "av2_0a1e6f0a.csv", _INTERACTION / "av2_0a1e6f0a.osm"
+    (scene,) = interaction.scenes_from_path(str(csv), map_path=str(osm))
+    return scene
+
+
+def _cfg_for(scene: Scene, cfg: GraphConfig) -> GraphConfig:
+    return dataclasses.replace(cfg, num_history=scene.num_history, num_future=scene.num_future)
+
+
+def _brute_force_nearest(dst_ref, src_ref, k, exclude_self):
+    """Per destination, the ``k`` nearest real sources by (distance rounded to the graph's
+    decimals, index), one Python sort per row."""
+    out = []
+    for v in range(len(dst_ref)):
+        d = [float(np.linalg.norm(dst_ref[v, :2] - src_ref[u, :2])) for u in range(len(src_ref))]
+        order = sorted(
+            (u for u in range(len(src_ref)) if not (exclude_self and u == v)),
+            key=lambda u, d=d: (round(d[u], graph_module._DIST_DECIMALS), u),
+        )
+        out.append(order[:k])
+    return out
+
+
+def _check_fully_connected(g, cfg: GraphConfig) -> dict:
+    """Asserts that every real destination's slots hold its nearest real sources up to the
+    cap (the four lane-lane sets together: the nearest other lanes) and that the truncation
+    counts are every candidate beyond the cap. Returns the kept edges per type."""
+    n = _node_counts(g)
+    refs = {k: np.asarray(getattr(g, f"{k}_ref"))[: n[k]] for k in n}
+    kept_total = {}
+    for name in EDGE_TYPES:
+        if name in _LANE_SETS:
+            continue
+        et, e = EdgeType(name), g.edges[name]
+        k = cfg.max_in_edges[name]
+        want = _brute_force_nearest(refs[et.dst], refs[et.src], k, exclude_self=False)
+        for v in range(n[et.dst]):
+            assert e.src[v][e.mask[v]].tolist() == want[v], (name, v)
+            assert not e.mask[v, len(want[v]) :].any(), (name, v)
+        kept = int(e.mask.sum())
+        assert int(g.num_truncated[name]) == n[et.dst] * n[et.src] - kept, name
+        kept_total[name] = kept
+    k = sum(cfg.max_in_edges[name] for name in _LANE_SETS)
+    want = _brute_force_nearest(refs["lane"], refs["lane"], k, exclude_self=True)
+    src = np.concatenate([g.edges[name].src for name in _LANE_SETS], axis=1)
+    mask = np.concatenate([g.edges[name].mask for name in _LANE_SETS], axis=1)
+    for v in range(n["lane"]):
+        assert src[v][mask[v]].tolist() == want[v], ("lane-lane", v)
+        assert not mask[v, len(want[v]) :].any(), ("lane-lane", v)
+    cut = [int(g.num_truncated[name]) for name in _LANE_SETS]
+    assert cut == [0, 0, 0, n["lane"] * (n["lane"] - 1) - int(mask.sum())]
+    kept_total["lane-lane"] = int(mask.sum())
+    # DeltaPoses as for any edge: the source's reference pose in the destination's frame.
+    for name in EDGE_TYPES:
+        et, e = EdgeType(name), g.edges[name]
+        rows, slots = np.nonzero(e.mask)
+        want_pose = geometry.delta_pose(
+            np.asarray(getattr(g, f"{et.src}_ref"))[e.src[rows, slots]],
+            np.asarray(getattr(g, f"{et.dst}_ref"))[rows],
+        )
+        np.testing.assert_allclose(e.pose[rows, slots], want_pose, rtol=0, atol=1e-12)
+    return kept_total
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=seeds)
+def test_fully_connected_edges_are_the_nearest_sources_up_to_the_cap(seed):
+    scene = random_scene(seed, num_agents=14, num_lanes=10, num_signs=8)
+    cfg = _fully_connected(SMALL)
+    g = build_graph(scene, cfg, float_dtype=np.float64)
+    kept = _check_fully_connected(g, cfg)
+    n = _node_counts(g)
+    # The caps bind: SMALL has more real sources than slots for the agent destinations.
+    assert kept["agent2agent"] == n["agent"] * min(n["agent"], 4)
+    assert kept["lane2agent"] == n["agent"] * min(n["lane"], 6)
+    # The node content is the semantic graph's: only the edges differ.
+    semantic = build_graph(scene, SMALL, float_dtype=np.float64)
+    for field in ("agent_hist", "agent_ref", "agent_id", "lane_points", "lane_ref", "sign_ref"):
+        np.testing.assert_array_equal(getattr(g, field), getattr(semantic, field), field)
+
+
+def test_fully_connected_edges_on_a_real_fixture_scene():
+    scene = _fixture_scene()
+    caps = {k: 3 for k in EDGE_TYPES} | {"lane_next": 2, "lane_left": 1}
+    base = dataclasses.replace(SMALL, max_agents=32, max_lanes=48, max_in_edges=caps)
+    cfg = _fully_connected(_cfg_for(scene, base))
+    g = build_graph(scene, cfg, float_dtype=np.float64)
+    n = _node_counts(g)
+    assert n["agent"] > 3 and n["lane"] > 9 and n["sign"] > 3  # the caps bind on every type
+    kept = _check_fully_connected(g, cfg)
+    assert kept["lane-lane"] == n["lane"] * 9
+    # The semantic graph of the same scene has fewer edges: the radius and topology bind.
+    semantic = build_graph(scene, _cfg_for(scene, base), float_dtype=np.float64)
+    assert sum(int(e.mask.sum()) for e in semantic.edges.values()) < sum(kept.values())
+
+
+def test_fully_connected_has_no_radius_limit():
+    # 500 m apart: far beyond both radii (10 m and 60 m), so the semantic graph has only the
+    # self-loops; fully connected, both agents hear each other while slots are free.
+    scene = _two_agent_scene(500.0, vehicle_speed=10.0)
+    assert _graph64(scene, ROOMY).edges["agent2agent"].mask.sum() == 2
+    g = _graph64(scene, _fully_connected(ROOMY))
+    e = g.edges["agent2agent"]
+    ped, veh = (int(np.flatnonzero(g.agent_id == i)[0]) for i in (1, 2))
+    assert e.src[ped][e.mask[ped]].tolist() == [ped, veh]  # nearest first: itself at 0 m
+    assert e.src[veh][e.mask[veh]].tolist() == [veh, ped]
+    assert int(g.num_truncated["agent2agent"]) == 0
+    # With one slot the farther agent is cut and counted.
+    one = dataclasses.replace(ROOMY, max_in_edges={**ROOMY.max_in_edges, "agent2agent": 1})
+    g = _graph64(scene, _fully_connected(one))
+    assert int(g.num_truncated["agent2agent"]) == 2
+
+
+def test_fully_connected_lane_slots_ignore_the_topology():
+    scene = random_scene(11, num_lanes=8)
+    bare = tuple(
+        dataclasses.replace(lane, next=(), prev=(), left=(), right=()) for lane in scene.lanes
+    )
+    no_topology = dataclasses.replace(scene, lanes=bare)
+    # Unsplit lanes (one piece each): without topology the semantic graph has no lane-lane
+    # edge at all, the fully connected one the nearest lanes, the same with or without it.
+    cfg = dataclasses.replace(SMALL, lane_split_m=1000.0)
+    semantic = build_graph(no_topology, cfg, float_dtype=np.float64)
+    assert sum(int(semantic.edges[name].mask.sum()) for name in _LANE_SETS) == 0
+    topology = build_graph(scene, cfg)
+    assert sum(int(topology.edges[name].mask.sum()) for name in _LANE_SETS) > 0
+    with_topology = build_graph(scene, _fully_connected(cfg), float_dtype=np.float64)
+    without = build_graph(no_topology, _fully_connected(cfg), float_dtype=np.float64)
+    assert _check_fully_connected(without, _fully_connected(cfg))["lane-lane"] == 8 * 7
+    for name in _LANE_SETS:
+        for field in ("src", "mask", "pose"):
+            a, b = getattr(with_topology.edges[name], field), getattr(without.edges[name], field)
+            np.testing.assert_array_equal(a, b, f"{name}.{field}")
+    # 7 other lanes fill lane_next (4), lane_prev (3 of 4); lane_left / lane_right stay empty.
+    assert [int(without.edges[n].mask[:8].sum(axis=1).max()) for n in _LANE_SETS] == [4, 3, 0, 0]
+
+
+def test_semantic_edges_is_a_config_field_and_part_of_the_cache_key():
+    from configs import default
+    from hdgt_jax import run_config
+    from hdgt_jax.data.cache import cache_key
+
+    config = default.get_config()
+    assert run_config.graph_config(config.data, 10, 30).semantic_edges is True
+    config.data.semantic_edges = False
+    assert run_config.graph_config(config.data, 10, 30).semantic_edges is False
+    # A config saved before the field existed built semantic edges.
+    del config.data["semantic_edges"]
+    assert run_config.graph_config(config.data, 10, 30).semantic_edges is True
+
+    class Source:
+        def describe(self):
+            return {"name": "fixed"}
+
+    assert cache_key(Source(), SMALL) != cache_key(Source(), _fully_connected(SMALL))
+    with pytest.raises(ValueError, match="GraphConfig.semantic_edges must be a bool, got 'no'"):
+        GraphConfig(semantic_edges="no")

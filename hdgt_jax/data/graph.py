@@ -19,6 +19,14 @@ Steps (HDGT_DESIGN.md sections 1, 2 and 7):
    points (a polyline's arc-length middle point, a polygon's centroid), as the paper states;
    the authors' release uses the nearest polyline point instead. Lane-lane edges follow the
    topology. Each destination keeps its ``max_in_edges[type]`` nearest in-edges.
+
+   With ``GraphConfig.semantic_edges=False`` (the paper's fully connected ablation) every
+   real node of an edge type's source type is a candidate (no radius, no buffers), kept nearest
+   first up to the same caps; a lane's lane-lane in-edges are its nearest other lanes, whatever
+   the topology, filling the ``lane_next``, ``lane_prev``, ``lane_left`` and ``lane_right``
+   slots in that order. Candidates beyond the cap are counted in ``num_truncated`` as always;
+   the lanes beyond the four lane-lane sets' total are counted under ``lane_right``, the last
+   set filled.
 """
 
 from __future__ import annotations
@@ -69,10 +77,14 @@ def build_graph(
         truncated[name] = _truncate(nodes, target_xy, limit, scene.scene_id, name)
     edges, distances = {}, {}
     eps = agent_radius(agents, cfg, scene.dt * scene.num_future)
+    lane_sets = None if cfg.semantic_edges else _nearest_lane_sets(lanes, cfg)
     for name in EDGE_TYPES:
-        edges[name], truncated[name] = _edge_set(
-            EdgeType(name), agents, lanes, signs, eps, cfg, distances
-        )
+        if lane_sets is not None and EdgeType(name) in _LANE_RELATIONS:
+            edges[name], truncated[name] = lane_sets[name]
+        else:
+            edges[name], truncated[name] = _edge_set(
+                EdgeType(name), agents, lanes, signs, eps, cfg, distances
+            )
     graph = _assemble(agents, lanes, signs, edges, truncated, cfg, scene_index, float_dtype)
     return graph.replace(scene_origin=origin)
 
@@ -407,7 +419,8 @@ def _distance(dst_ref: np.ndarray, src_ref: np.ndarray) -> np.ndarray:
 def _edge_set(etype: EdgeType, agents, lanes, signs, eps, cfg, distances) -> tuple[dict, int]:
     """One edge type; ``eps`` is ``agent_radius`` per agent node and ``distances`` caches the
     [N_dst, N_src] distance matrices by (dst, src) node type (a reversed pair transposes:
-    |a - b| and |b - a| are the same floats)."""
+    |a - b| and |b - a| are the same floats). Without ``cfg.semantic_edges`` every real
+    source is a candidate (the lane-lane types are ``_nearest_lane_sets``'s)."""
     nodes = {"agent": agents, "lane": lanes, "sign": signs}
     src, dst = nodes[etype.src], nodes[etype.dst]
     k = cfg.max_in_edges[etype.value]
@@ -425,16 +438,45 @@ def _edge_set(etype: EdgeType, agents, lanes, signs, eps, cfg, distances) -> tup
             else:
                 distances[key] = _distance(dst["ref"][:, None], src["ref"][None])
         # Many candidates: sorting each row of the matrix is faster than sorting a list.
-        candidate = distances[key] < radius_threshold(etype, eps)
+        if cfg.semantic_edges:
+            candidate = distances[key] < radius_threshold(etype, eps)
+        else:
+            candidate = np.ones(distances[key].shape, bool)
         index, mask = select_nearest(distances[key], candidate, k)
         num_candidates = int(candidate.sum())
+    edge_set = _with_poses(index, mask, src["ref"], dst["ref"])
+    return edge_set, int(num_candidates - mask.sum())
+
+
+def _with_poses(index, mask, src_ref, dst_ref) -> dict:
+    """The edge set of the slots ``index`` / ``mask`` [N_dst, k] with their DeltaPoses
+    (identity in unused slots)."""
     pose = (
-        geometry.delta_pose(src["ref"][index], dst["ref"][:, None])
-        if len(src["ref"])
+        geometry.delta_pose(src_ref[index], dst_ref[:, None])
+        if len(src_ref)
         else (np.zeros(index.shape + (4,)))
     )
     pose = np.where(mask[..., None], pose, _IDENTITY_POSE)
-    return {"src": index, "mask": mask, "pose": pose}, int(num_candidates - mask.sum())
+    return {"src": index, "mask": mask, "pose": pose}
+
+
+def _nearest_lane_sets(lanes: dict, cfg: GraphConfig) -> dict:
+    """The lane-lane edge sets without topology (``semantic_edges=False``): per lane, its
+    nearest other lanes up to the four relations' total cap, in the slots of ``lane_next``,
+    ``lane_prev``, ``lane_left`` and ``lane_right`` in that order. Returns relation ->
+    (edge set, truncated); the lanes beyond the total cap count under the last relation."""
+    ref = lanes["ref"]
+    n = len(ref)
+    caps = [cfg.max_in_edges[rel.value] for rel in _LANE_RELATIONS]
+    dist = _distance(ref[:, None], ref[None])
+    index, mask = select_nearest(dist, ~np.eye(n, dtype=bool), sum(caps))
+    cut = n * (n - 1) - int(mask.sum())
+    out = {}
+    start = np.cumsum(caps) - caps
+    for i, (rel, lo, k) in enumerate(zip(_LANE_RELATIONS, start, caps, strict=True)):
+        edge_set = _with_poses(index[:, lo : lo + k], mask[:, lo : lo + k], ref, ref)
+        out[rel.value] = (edge_set, cut if i == len(caps) - 1 else 0)
+    return out
 
 
 def select_nearest(dist: np.ndarray, candidate: np.ndarray, k: int):

@@ -42,6 +42,13 @@ class GraphConfig:
       max_in_edges: in-edge slots per destination for each edge type (K_e).
       radius_buffer_m: per ``AgentType`` buffer of the adaptive radius.
       num_history, num_future: H and F; scenes must match.
+      semantic_edges: True: the typed radius / topology edges (paper Sec. 4.1.3). False: the
+        paper's fully connected ablation (Table "Semantic"), within the same slot caps: every
+        edge type's candidate sources are all real nodes of its source type (no radius, no
+        buffers), kept nearest first up to ``max_in_edges``; a lane's lane-lane in-edges are
+        its nearest other lanes whatever the topology, filling the ``lane_next``,
+        ``lane_prev``, ``lane_left`` and ``lane_right`` slots in that order (run the model
+        with ``merge_lane_edges=True`` so that they form one relation).
     """
 
     max_agents: int = 64
@@ -58,6 +65,7 @@ class GraphConfig:
     radius_buffer_m: Mapping[int, float] = dataclasses.field(
         default_factory=lambda: dict(DEFAULT_RADIUS_BUFFER_M)
     )
+    semantic_edges: bool = True
 
     def __post_init__(self):
         missing = set(EDGE_TYPES) - set(self.max_in_edges)
@@ -69,5 +77,9 @@ class GraphConfig:
         for name in ("lane_points", "sign_points"):
             if getattr(self, name) < 2:
                 raise ValueError(f"GraphConfig.{name} must be >= 2, got {getattr(self, name)}")
+        if not isinstance(self.semantic_edges, bool):
+            raise ValueError(
+                f"GraphConfig.semantic_edges must be a bool, got {self.semantic_edges!r}"
+            )
         if not self.lane_split_m > 0:
             raise ValueError(f"GraphConfig.lane_split_m must be > 0, got {self.lane_split_m}")

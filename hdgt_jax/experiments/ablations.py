@@ -93,8 +93,9 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("no_map", "agents only, no lane or sign nodes", {"model.use_map": False}),
     Variant(
         "fully_connected",
-        "every node pair within the radius cap instead of the typed radius / topology edges",
-        {"data.semantic_edges": False},
+        "fully connected within the same slot caps (nearest nodes, no radius, no lane "
+        "topology; one lane-lane relation) instead of the typed radius / topology edges",
+        {"data.semantic_edges": False, "model.merge_lane_edges": True},
     ),
     Variant(
         "shared_params",
