@@ -77,6 +77,8 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.use_map = True
     config.model.heterogeneous = True
     config.model.merge_lane_edges = False
+    config.model.typed_map_nodes = True  # ablation: False (lanes and signs as one node type)
+    config.model.edge_features = "viewshift"  # ablation: "relative" (the paper's Relative Edge)
     config.model.aggregator = "attention"  # ablation: "gcn"
     # "bfloat16": the feature matmuls take bfloat16 operands (float32 accumulation and
     # parameters); several times faster on CPUs with bfloat16 matrix units (AMX) and GPUs.

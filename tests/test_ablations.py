@@ -25,25 +25,46 @@ from tests.conftest import run_script
 _BUDGET_MINUTES = 0.05  # 3 s from the process start: spent before the first step compiles
 
 
+# Where every switch of the table exists, the sweep runs on the tiny config without this
+# variant's field (one only the HDGT constructor reads, which then takes its default).
+_FALLBACK = ("relative_edge", "model.edge_features")
+
+
+def _missing_switch() -> tuple[str, str, bool]:
+    """(variant, field, dropped): the first variant whose switch the tiny config lacks (yet),
+    else ``_FALLBACK`` with dropped=True (the sweep's config drops that field)."""
+    config = tiny.get_config()
+    for variant in ablations.VARIANTS:
+        missing = [f for f in variant.overrides if not ablations.has_field(config, f)]
+        if missing:
+            return variant.name, missing[0], False
+    assert ablations.has_field(config, _FALLBACK[1]), _FALLBACK
+    return (*_FALLBACK, True)
+
+
+_UNAVAILABLE, _MISSING_FIELD, _DROPPED = _missing_switch()
+_VARIANTS = ["constant_velocity", "mlp", _UNAVAILABLE]
+
+
 def _tiny_config():
     config = tiny.get_config()
     config.train.num_steps = 4
     config.train.eval_every = 2
+    if _DROPPED:
+        section, field = _MISSING_FIELD.split(".")
+        del config[section][field]
     return config
 
 
-def _missing_switch() -> tuple[str, str]:
-    """(variant, field) of the first variant whose switch the config lacks (yet)."""
-    config = _tiny_config()
-    for variant in ablations.VARIANTS:
-        missing = [f for f in variant.overrides if not ablations.has_field(config, f)]
-        if missing:
-            return variant.name, missing[0]
-    raise AssertionError("every switch of the table exists: test a variant of a missing field")
+# The same base config for the sweep's command line (a config file reads no test module).
+_DROPPED_CONFIG = f"""from configs import tiny
 
 
-_UNAVAILABLE, _MISSING_FIELD = _missing_switch()
-_VARIANTS = ["constant_velocity", "mlp", _UNAVAILABLE]
+def get_config():
+    config = tiny.get_config()
+    del config.{_MISSING_FIELD.split(".")[0]}["{_MISSING_FIELD.split(".")[1]}"]
+    return config
+"""
 
 
 @pytest.fixture(scope="module")
@@ -51,11 +72,16 @@ def sweep(tmp_path_factory, subprocess_env):
     """(workdir, output) of a one-seed sweep of the tiny config: the MLP stopped by its
     budget, constant velocity, and a variant whose switch the config lacks."""
     workdir = tmp_path_factory.mktemp("ablations") / "sweep"
+    config_file = "configs/tiny.py"
+    if _DROPPED:
+        config_file = str(workdir.parent / "tiny_without_switch.py")
+        with open(config_file, "w") as f:
+            f.write(_DROPPED_CONFIG)
     proc = run_script(
         "-m",
         "hdgt_jax.experiments.ablations",
         f"--workdir={workdir}",
-        "--config=configs/tiny.py",
+        f"--config={config_file}",
         "--config.train.num_steps=4",
         "--config.train.eval_every=2",
         f"--variants={','.join(_VARIANTS)}",
@@ -197,6 +223,8 @@ def test_the_default_budget_fits_the_whole_table_into_90_minutes():
     assert by_name["mlp"].configs[0].model.num_modes == config.model.num_modes
     assert [c.seed for c in by_name["gcn"].configs.values()] == seeds
     budget = ablations.default_budget_s(planned, len(seeds))
+    # fully_connected builds graphs of its own (data.semantic_edges): twice the preparation.
+    assert ablations.data_sections(planned) == 2
     runs = len(ablations.trained(planned)) * len(seeds)
     assert runs >= 2 * 9  # 8 HDGT variants (layers_3 is full) and the MLP, two seeds each
     assert 60 <= budget and ablations.estimate_minutes(planned, len(seeds), budget) <= 90

@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 
 from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
-from hdgt_jax.model.hdgt import HDGT, fixed_frame_origin, layer_runs
+from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder
+from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.model.layers import Dense, bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
@@ -40,6 +41,8 @@ SWITCHES = {
     # Two switches that touch different code (slot concatenation, aggregation) share one
     # model, which saves a compilation.
     "merged_lanes_gcn": {"merge_lane_edges": True, "aggregator": "gcn"},
+    "one_map_node_type": {"typed_map_nodes": False},
+    "relative_edge": {"edge_features": "relative"},
 }
 
 
@@ -142,6 +145,45 @@ def test_switches_change_the_parameter_tree():
     # GCN: a message MLP per relation and an MLP node update of [sum, old feature], no FFN.
     assert "message_out" in merged["rel_agent2agent"]
     assert set(merged["node_agent"]) == {"agg_norm", "update"}
+    # One map node type: one ViewShift unit, LayerNorm and node update for lanes and signs,
+    # one relation over the lane and sign slots into agents, one group for agent -> map.
+    one_map = tree("one_map_node_type")
+    assert {k for k in one_map if k.startswith("view_shift_")} == {
+        "view_shift_agent",
+        "view_shift_map",
+    }
+    assert {"lane_encoder", "sign_encoder"} <= set(one_map)  # inputs differ: per modality
+    lanes = {f"rel_{e}" for e in ("lane_next", "lane_prev", "lane_left", "lane_right")}
+    assert set(one_map["layer_0"]) == lanes | {
+        "norm_agent",
+        "norm_map",
+        "norm_updated_agent",
+        "norm_updated_map",
+        "node_agent",
+        "node_map",
+        "rel_agent2agent",
+        "rel_lane2agent",
+        "rel_sign2agent",
+        "rel_agent2lane",
+        "rel_agent2sign",
+    }
+    assert set(one_map["layer_1"]) == {"norm_agent", "node_agent", "rel_agent2agent"} | {
+        "rel_lane2agent",
+        "rel_sign2agent",
+    }
+    # Every edge type keeps its relation (the paper: "keep all the edges unchanged"); the
+    # shared map node update reads one aggregate per relation into lanes or signs (agent2lane,
+    # agent2sign and the four lane-lane ones; a node reads zeros for the other type's).
+    combine = one_map["layer_0"]["node_map"]["combine"]["dense_0"]["kernel"]
+    assert combine.shape[0] == 6 * BASE["hidden"]
+    # Relative edges: the encoders encode the edges; no ViewShift is built.
+    relative = tree("relative_edge")
+    assert not [k for k in relative if k.startswith("view_shift")]
+    assert set(relative) == set(default) - {f"view_shift_{t}" for t in NODE_TYPES}
+    chex.assert_trees_all_equal_shapes(relative["agent_encoder"], default["agent_encoder"])
+    # Without heterogeneous parameters everything is shared already: no further change.
+    shared = HDGT(heterogeneous=False)
+    assert HDGT(heterogeneous=False, typed_map_nodes=False).relations == shared.relations
 
 
 def test_jit_matches_no_jit():
@@ -173,13 +215,14 @@ def test_jit_matches_no_jit():
         np.testing.assert_allclose(np.asarray(j)[real], np.asarray(e)[real], rtol=1e-5, atol=1e-5)
 
 
+# Every switch that changes how inputs enter a frame, each under its own examples.
+@pytest.mark.parametrize("switch", ["default", "fixed_frame", "relative_edge"])
 @settings(max_examples=4, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     rotation=st.floats(-np.pi, np.pi),
     tx=st.floats(-300, 300),
     ty=st.floats(-300, 300),
-    switch=st.sampled_from(["default", "fixed_frame"]),
 )
 def test_rigid_transform_leaves_agent_frame_outputs_unchanged(seed, rotation, tx, ty, switch):
     scene = gf.random_scene(seed, SIZES)
@@ -212,7 +255,7 @@ def test_permuting_nodes_and_slots_permutes_outputs(seed):
     assert_close(logits_p[real], logits[perms["agent"]][real], 1e-5)
 
 
-@pytest.mark.parametrize("switch", ["default", "merged_lanes_gcn"])
+@pytest.mark.parametrize("switch", ["default", "merged_lanes_gcn", "relative_edge"])
 def test_padding_changes_no_real_output(switch):
     graph = gf.random_graph(5, SIZES)
     padded = gf.pad_graph(graph, agents=2, lanes=3, signs=2, slots=2, seed=6)
@@ -304,6 +347,8 @@ def test_invalid_switch_values_raise():
         HDGT(hidden=30, num_heads=4)
     with pytest.raises(ValueError, match="edge_source"):
         HDGT(edge_source="next")
+    with pytest.raises(ValueError, match="edge_features"):
+        HDGT(edge_features="raw")
     with pytest.raises(ValueError, match="mlp_ratio"):
         HDGT(mlp_ratio=0)
     with pytest.raises(ValueError, match="one scene"):
@@ -465,3 +510,45 @@ def test_dense_equals_flax_dense_with_the_same_parameters(width):
     np.testing.assert_allclose(
         ours.apply(params, x), flax_dense.apply(params, x), rtol=1e-6, atol=1e-6
     )
+
+
+def test_relative_edges_are_the_source_inputs_encoded_in_the_destination_frame():
+    """Each initial edge feature of ``edge_features="relative"`` is the source type's encoder
+    (the nodes' parameters) of the source's input moved by the slot's DeltaPose."""
+    model, params = model_and_params("relative_edge")
+    graph = gf.random_graph(0, SIZES)
+    _, state = jax.jit(functools.partial(model.apply, mutable="intermediates"))(params, graph)
+    edges = state["intermediates"]["edges"][0]
+    p, h = params["params"], model.hidden
+
+    def encode(module, name, *args):
+        return np.asarray(jax.jit(module.apply)({"params": p[name]}, *args))
+
+    for name, source in (("agent2agent", "agent"), ("lane2agent", "lane"), ("sign2agent", "sign")):
+        es = graph.edges[name]
+        mask, src, pose = np.asarray(es.mask), np.asarray(es.src)[es.mask], es.pose[es.mask]
+        if source == "agent":
+            hist = transform_hist(jnp.asarray(graph.agent_hist)[src], jnp.asarray(pose))
+            want = encode(
+                AgentEncoder(h, len(AgentType)), "agent_encoder", hist, graph.agent_type[src]
+            )
+        elif source == "lane":
+            points = apply_pose(jnp.asarray(graph.lane_points)[src], jnp.asarray(pose)[:, None])
+            args = (graph.lane_type[src], graph.lane_light[src], graph.lane_stop[src])
+            want = encode(LaneEncoder(h), "lane_encoder", points, *args)
+        else:
+            points = apply_pose(jnp.asarray(graph.sign_points)[src], jnp.asarray(pose)[:, None])
+            want = encode(SignEncoder(h), "sign_encoder", points, graph.sign_type[src])
+        assert mask.sum() >= 2 and len(np.unique(src)) >= 2, name
+        assert_close(np.asarray(edges[name])[mask], want, 1e-5)
+    # The self-loop of agent2agent has the identity DeltaPose: its edge is the node's input
+    # encoded as the node is; a slot of another agent is not.
+    es = graph.edges["agent2agent"]
+    own = encode(
+        AgentEncoder(h, len(AgentType)), "agent_encoder", graph.agent_hist, graph.agent_type
+    )
+    rows, slots = np.nonzero(
+        np.asarray(es.mask) & (np.asarray(es.src) == np.arange(len(own))[:, None])
+    )
+    assert len(rows) >= 2
+    assert_close(np.asarray(edges["agent2agent"])[rows, slots], own[rows], 1e-5)

@@ -74,6 +74,12 @@ SWITCHES = {
     # model, which saves a compilation.
     "merged_lane_edges_gcn": {"merge_lane_edges": True, "aggregator": "gcn"},
     "paper_edges": {"num_layers": 3, "edge_source": "previous", "mlp_ratio": 4},
+    # Lanes and signs as one map node type: one relation over the lane2agent and sign2agent
+    # slots, shared map parameters; every input and edge type still matters.
+    "one_map_node_type": {"typed_map_nodes": False},
+    # The Relative Edge strategy: the encoders run per slot on the source's input moved by
+    # the DeltaPose (which must still matter); padded slots must stay inert.
+    "relative_edge": {"edge_features": "relative"},
     # A depth ablation: at one layer the lane topology and the agent -> map relations cannot
     # reach the heads (the model warns and builds nothing for them).
     "one_layer": {"num_layers": 1, "allow_unreachable": True},

@@ -243,12 +243,26 @@ def trained(planned: Sequence[Planned]) -> set[str]:
     }
 
 
+def data_sections(planned: Sequence[Planned]) -> int:
+    """How many distinct data sections the trained runs of one seed use: graphs are built
+    once per seed and data section (``_prepare``), e.g. twice when ``fully_connected`` builds
+    its own graphs."""
+    sections = {
+        json.dumps(config.data.to_dict(), sort_keys=True)
+        for p in planned
+        if not p.unavailable and p.variant.kind != "constant_velocity"
+        for config in list(p.configs.values())[:1]
+    }
+    return max(len(sections), 1)
+
+
 def default_budget_s(planned: Sequence[Planned], num_seeds: int) -> float:
     """The per-run budget that fits the whole table (every available variant at
     ``num_seeds`` seeds) into ``SWEEP_MINUTES``, the costs outside the budgets included; a
     ``--variants`` subset runs at the same budget, so its runs compare with a full sweep."""
     num_runs = len(trained(planned)) * num_seeds
-    fixed = num_seeds * (PREPARE_S_PER_SEED + CONSTANT_VELOCITY_S) + num_runs * AFTER_BUDGET_S
+    prepare = PREPARE_S_PER_SEED * data_sections(planned)
+    fixed = num_seeds * (prepare + CONSTANT_VELOCITY_S) + num_runs * AFTER_BUDGET_S
     budget = (60.0 * SWEEP_MINUTES - fixed) / max(num_runs, 1)
     if budget < 30.0:
         raise ValueError(
@@ -261,8 +275,9 @@ def default_budget_s(planned: Sequence[Planned], num_seeds: int) -> float:
 def estimate_minutes(planned: Sequence[Planned], num_seeds: int, budget_s: float) -> float:
     num_runs = len(trained(planned)) * num_seeds
     cv = any(p.variant.kind == "constant_velocity" for p in planned)
+    prepare = PREPARE_S_PER_SEED * data_sections(planned)
     return (
-        num_seeds * (PREPARE_S_PER_SEED + (CONSTANT_VELOCITY_S if cv else 0.0))
+        num_seeds * (prepare + (CONSTANT_VELOCITY_S if cv else 0.0))
         + num_runs * (budget_s + AFTER_BUDGET_S)
     ) / 60.0
 

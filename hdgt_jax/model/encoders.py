@@ -9,7 +9,9 @@
   features, with learnable sub-type embeddings; lanes add their traffic-light state over
   the history and their stop-sign control;
 * ``ViewShift``: the initial edge feature e0(u -> v) = MLP_type(u)(concat[u0, DeltaPose]),
-  one MLP per source *node* type (agent, lane, sign), as in the paper's Eq. (1).
+  one MLP per source *node* type (agent, lane, sign), as in the paper's Eq. (1) (one for
+  lanes and signs with ``HDGT.typed_map_nodes=False``; none with
+  ``HDGT.edge_features="relative"``, where the encoders above encode every edge slot).
 
 Shape letters: N nodes, T history steps, P points, H ``hidden``.
 """

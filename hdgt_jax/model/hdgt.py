@@ -23,6 +23,18 @@ Ablation switches (paper Sec. 4.5-4.6):
   per-modality encoders stay, since their inputs differ); each destination attends over all
   of its in-edges in one softmax.
 * ``merge_lane_edges=True``: the four lane-lane edge types form one relation.
+* ``typed_map_nodes=False``: lanes and signs are one map node type (paper Table 6): one
+  parameter set downstream of the (per-modality) encoders: one ViewShift unit
+  ``view_shift_map``, one LayerNorm / node update ``norm_map`` / ``node_map``; every edge
+  type keeps its own relation and parameters ("we merge the node type of all lanes and
+  traffic signs while keep all the edges unchanged"). With ``heterogeneous=False``
+  everything is shared already and the switch changes nothing.
+* ``edge_features="relative"``: the paper's "Relative Edge" strategy (Sec. 4.5): each
+  in-edge's initial feature is the source node's own input (history, or lane / sign points)
+  re-expressed in the destination's frame by the slot's DeltaPose and encoded per slot by
+  the source type's encoder (the nodes' encoder modules and parameters), instead of the
+  ViewShift of the source's node feature; no ViewShift parameters are built. The encoders
+  run once per edge slot instead of once per node.
 * ``aggregator="gcn"``: the paper's "GCN Function": per-relation message MLPs summed over the
   in-edges and an MLP node update of [aggregate, old feature] replace the attention and FFN.
 """
@@ -42,7 +54,6 @@ from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder, View
 from hdgt_jax.model.hdgt_layer import (
     AGGREGATORS,
     EDGE_SOURCES,
-    SHARED,
     HDGTLayer,
     LayerPlan,
     Relation,
@@ -51,6 +62,7 @@ from hdgt_jax.model.hdgt_layer import (
     gather_sources,
     initial_edges,
     min_layers,
+    node_group,
     plan_layers,
     unreachable_relations,
 )
@@ -60,6 +72,7 @@ from hdgt_jax.ops import geometry
 from hdgt_jax.types import AGENT_FEATURES, AgentType, EdgeType, SceneGraph
 
 FRAMES = ("relative", "fixed")
+EDGE_FEATURES = ("viewshift", "relative")
 NUM_AGENT_TYPES = len(AgentType)
 _IDENTITY_POSE = (0.0, 0.0, 1.0, 0.0)
 _XY = slice(AGENT_FEATURES.index("x"), AGENT_FEATURES.index("y") + 1)
@@ -103,6 +116,15 @@ def _origin_refs(graph: SceneGraph, num_scenes: int, num_nodes: int) -> chex.Arr
     return ref if num_scenes == 1 else jnp.repeat(ref, num_nodes // num_scenes, axis=0)
 
 
+def transform_hist(hist: chex.Array, pose: chex.Array) -> chex.Array:
+    """Agent histories ``[N, T, C]`` of frame u in frame v, ``pose [N, 4]`` per row:
+    positions moved, velocities and headings rotated, the other channels kept."""
+    pose = pose[:, None]
+    hist = hist.at[..., _XY].set(apply_pose(hist[..., _XY], pose))
+    hist = hist.at[..., _VEL].set(_rotate(hist[..., _VEL], pose))
+    return hist.at[..., _HEADING].set(_rotate(hist[..., _HEADING], pose))
+
+
 def _fixed_frame_inputs(
     graph: SceneGraph, num_scenes: int
 ) -> tuple[chex.Array, chex.Array, chex.Array]:
@@ -111,11 +133,7 @@ def _fixed_frame_inputs(
     def pose(node_ref: chex.Array) -> chex.Array:
         return geometry.delta_pose(node_ref, _origin_refs(graph, num_scenes, len(node_ref)))
 
-    agent_pose = pose(graph.agent_ref)[:, None]
-    hist = graph.agent_hist
-    hist = hist.at[..., _XY].set(apply_pose(hist[..., _XY], agent_pose))
-    hist = hist.at[..., _VEL].set(_rotate(hist[..., _VEL], agent_pose))
-    hist = hist.at[..., _HEADING].set(_rotate(hist[..., _HEADING], agent_pose))
+    hist = transform_hist(graph.agent_hist, pose(graph.agent_ref))
     lanes = apply_pose(graph.lane_points, pose(graph.lane_ref)[:, None])
     signs = apply_pose(graph.sign_points, pose(graph.sign_ref)[:, None])
     return hist, lanes, signs
@@ -182,6 +200,9 @@ class HDGT(nn.Module):
       use_map: use lane and sign nodes.
       heterogeneous: type-specific parameters (False: one shared set).
       merge_lane_edges: one relation for the four lane-lane edge types.
+      typed_map_nodes: lanes and signs are distinct node types (False: one map node type).
+      edge_features: initial edge features: "viewshift" (the paper's method) or "relative"
+        (the source's input in the destination's frame, encoded per slot).
       aggregator: "attention" or "gcn".
       edge_source: what a layer's edge update reads of its source node: "previous" (the
         layer's input, the paper's equations) or "updated" (after the layer's node update:
@@ -211,6 +232,8 @@ class HDGT(nn.Module):
     use_map: bool = True
     heterogeneous: bool = True
     merge_lane_edges: bool = False
+    typed_map_nodes: bool = True
+    edge_features: str = "viewshift"
     aggregator: str = "attention"
     edge_source: str = "updated"
     mlp_ratio: int = 1
@@ -224,6 +247,10 @@ class HDGT(nn.Module):
         if self.aggregator not in AGGREGATORS:
             raise ValueError(
                 f"HDGT.aggregator must be one of {AGGREGATORS}, got {self.aggregator!r}"
+            )
+        if self.edge_features not in EDGE_FEATURES:
+            raise ValueError(
+                f"HDGT.edge_features must be one of {EDGE_FEATURES}, got {self.edge_features!r}"
             )
         if self.edge_source not in EDGE_SOURCES:
             raise ValueError(
@@ -246,7 +273,9 @@ class HDGT(nn.Module):
 
     @property
     def relations(self) -> tuple[Relation, ...]:
-        return build_relations(self.use_map, self.heterogeneous, self.merge_lane_edges)
+        return build_relations(
+            self.use_map, self.heterogeneous, self.merge_lane_edges, self.typed_map_nodes
+        )
 
     @property
     def plans(self) -> tuple[LayerPlan, ...]:
@@ -301,23 +330,24 @@ class HDGT(nn.Module):
             hist, lane_points, sign_points = _fixed_frame_inputs(graph, num_scenes)
         else:
             hist, lane_points, sign_points = graph.agent_hist, graph.lane_points, graph.sign_points
-        nodes = {
-            "agent": AgentEncoder(self.hidden, NUM_AGENT_TYPES, name="agent_encoder")(
-                hist, graph.agent_type
-            )
-        }
+        # Each modality's encoder inputs (in the node's own frame, or the fixed frame) and
+        # the encoder, which ``edge_features="relative"`` also runs per edge slot.
+        raw = {"agent": (hist, graph.agent_type)}
+        encoders = {"agent": AgentEncoder(self.hidden, NUM_AGENT_TYPES, name="agent_encoder")}
         node_masks = {"agent": graph.agent_mask}
         if self.use_map:
-            nodes["lane"] = LaneEncoder(self.hidden, self.matmul_dtype, name="lane_encoder")(
-                lane_points, graph.lane_type, graph.lane_light, graph.lane_stop
-            )
-            nodes["sign"] = SignEncoder(self.hidden, self.matmul_dtype, name="sign_encoder")(
-                sign_points, graph.sign_type
-            )
+            raw["lane"] = (lane_points, graph.lane_type, graph.lane_light, graph.lane_stop)
+            raw["sign"] = (sign_points, graph.sign_type)
+            encoders["lane"] = LaneEncoder(self.hidden, self.matmul_dtype, name="lane_encoder")
+            encoders["sign"] = SignEncoder(self.hidden, self.matmul_dtype, name="sign_encoder")
             node_masks["lane"] = graph.lane_mask
             node_masks["sign"] = graph.sign_mask
+        nodes = {t: encoders[t](*raw[t]) for t in encoders}
         inputs = {r.name: _relation_inputs(graph, r, node_masks, fixed) for r in relations}
-        edges = self._view_shift(nodes, [by_name[n] for n in first], inputs)
+        if self.edge_features == "relative":
+            edges = _relative_edges(encoders, raw, [by_name[n] for n in first], inputs)
+        else:
+            edges = self._view_shift(nodes, [by_name[n] for n in first], inputs)
         # Edge features entering every layer, then leaving the last one (for tests and
         # inspection: ``apply(..., mutable="intermediates")``; a no-op otherwise).
         self.sow("intermediates", "edges", edges)
@@ -330,6 +360,7 @@ class HDGT(nn.Module):
             relations,
             self.heterogeneous,
             edge_source=self.edge_source,
+            typed_map_nodes=self.typed_map_nodes,
             mlp_ratio=self.mlp_ratio,
             matmul_dtype=self.matmul_dtype,
         )
@@ -369,7 +400,9 @@ class HDGT(nn.Module):
         inputs: dict[str, RelationInputs],
     ) -> dict[str, chex.Array]:
         """Initial edge features e0 of the given relations: relation name -> [N_dst, K, H]."""
-        group = (lambda s: s) if self.heterogeneous else (lambda s: SHARED)
+        group = functools.partial(
+            node_group, heterogeneous=self.heterogeneous, typed_map_nodes=self.typed_map_nodes
+        )
         sources = [s for s in nodes if any(s in r.sources for r in relations)]
         units = {
             g: ViewShift(self.hidden, self.matmul_dtype, name=f"view_shift_{g}")
@@ -382,3 +415,52 @@ class HDGT(nn.Module):
             src_part = gather_sources(projected, r, inputs[r.name].src)
             edges[r.name] = units[unit_name](src_part, inputs[r.name].pose)
         return edges
+
+
+def _inputs_in_frame(
+    node_type: str, raw: tuple[chex.Array, ...], pose: chex.Array
+) -> tuple[chex.Array, ...]:
+    """A node type's encoder inputs (rows already gathered onto slots) moved by ``pose``
+    [M, 4] per row into the destination's frame; ids and flags are kept."""
+    if node_type == "agent":
+        hist, *rest = raw
+        return (transform_hist(hist, pose), *rest)
+    points, *rest = raw
+    return (apply_pose(points, pose[:, None]), *rest)
+
+
+def _relative_edges(
+    encoders: dict[str, nn.Module],
+    raw: dict[str, tuple[chex.Array, ...]],
+    relations: list[Relation],
+    inputs: dict[str, RelationInputs],
+) -> dict[str, chex.Array]:
+    """The Relative Edge strategy's initial edge features: relation name -> [N_dst, K, H].
+
+    Per slot, the source's encoder inputs are gathered, re-expressed in the destination's
+    frame with the slot's DeltaPose and encoded by the source type's encoder. Padded slots
+    (whose source index and DeltaPose may hold anything) encode all-zero inputs with the
+    identity pose, so that they stay finite and carry no gradient to any input.
+    """
+    identity = jnp.asarray(_IDENTITY_POSE, jnp.float32)
+    edges = {}
+    for r in relations:
+        rel = inputs[r.name]
+        start, parts = 0, []
+        for s, idx in zip(r.sources, rel.src, strict=True):
+            n, k = idx.shape
+            mask = rel.mask[:, start : start + k].reshape(-1)
+            pose = rel.pose[:, start : start + k].reshape(-1, 4)
+            start += k
+            pose = jnp.where(mask[:, None], pose, identity.astype(pose.dtype))
+            flat = idx.reshape(-1)
+
+            def gather(x, flat=flat, mask=mask):
+                x = jnp.take(x, flat, axis=0)
+                keep = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+                return jnp.where(keep, x, jnp.zeros((), x.dtype))
+
+            moved = _inputs_in_frame(s, tuple(gather(x) for x in raw[s]), pose)
+            parts.append(encoders[s](*moved).reshape(n, k, -1))
+        edges[r.name] = jnp.concatenate(parts, axis=1)
+    return edges

@@ -4,7 +4,15 @@ Relations. The model attends over *relations*: one relation is one softmax over 
 destination's slots with one set of parameters. Normally a relation is one edge type;
 ``merge_lane_edges`` concatenates the slots of the four lane-lane types into one relation;
 with ``heterogeneous=False`` every destination type has one relation made of all its in-edge
-types and all relations share one parameter set (a homogeneous graph transformer).
+types and all relations share one parameter set (a homogeneous graph transformer). With
+``typed_map_nodes=False`` lanes and signs are one node type, ``map`` (``node_group``): lane
+and sign nodes share their LayerNorm and node-update parameters (and the model their
+ViewShift unit), while every edge type keeps its own relation, as in the paper's
+"Homogeneous Map Node" ablation ("we merge the node type of all lanes and traffic signs
+while keep all the edges unchanged"). A node update reads one aggregate
+slot per relation group into its node group, in ``build_relations`` order; a node type
+without any relation of a group (a sign has no lane-lane in-edges) reads zeros there, as a
+destination without a real slot does.
 
 Per layer, from node features v and edge features e (pre-LayerNorm residual blocks, as in
 the paper's Transformer equations; W = ``mlp_ratio`` * H):
@@ -59,6 +67,7 @@ AGGREGATORS = ("attention", "gcn")
 EDGE_SOURCES = ("previous", "updated")
 LANE_LANE_TYPES = ("lane_next", "lane_prev", "lane_left", "lane_right")
 SHARED = "shared"
+MAP = "map"  # the one map node type of ``typed_map_nodes=False``
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,13 +92,26 @@ class Relation:
         return tuple(EdgeType(p).src for p in self.parts)
 
 
+def node_group(node_type: str, heterogeneous: bool, typed_map_nodes: bool = True) -> str:
+    """The parameter set (LayerNorms, node update, ViewShift) of a node type."""
+    if not heterogeneous:
+        return SHARED
+    if not typed_map_nodes and node_type in ("lane", "sign"):
+        return MAP
+    return node_type
+
+
 def build_relations(
-    use_map: bool, heterogeneous: bool, merge_lane_edges: bool
+    use_map: bool, heterogeneous: bool, merge_lane_edges: bool, typed_map_nodes: bool = True
 ) -> tuple[Relation, ...]:
     """The relations of the model for the given ablation switches.
 
     Without the map only ``agent2agent`` remains (lane and sign nodes are dropped).
+    ``typed_map_nodes`` does not change the relations (the paper keeps every edge type when
+    it merges the map node types); it is accepted so that every switch reaches this one
+    function the same way.
     """
+    del typed_map_nodes
     edge_types = EDGE_TYPES if use_map else ("agent2agent",)
     if not heterogeneous:
         dsts = tuple(dict.fromkeys(EdgeType(e).dst for e in edge_types))
@@ -105,6 +127,22 @@ def build_relations(
             continue
         relations.append(Relation(e, EdgeType(e).dst, (e,), e))
     return tuple(relations)
+
+
+def aggregate_slots(relations: Sequence[Relation], group_of_node) -> dict[str, tuple[str, ...]]:
+    """Per node group, the relation groups whose aggregates its node update reads, in order.
+
+    ``group_of_node``: node type -> node group. Every relation into a node group has a slot;
+    a node type of the group without a relation of that relation group reads zeros there.
+    """
+    slots: dict[str, dict[str, None]] = {}
+    seen: set[tuple[str, str]] = set()
+    for r in relations:
+        if (r.dst, r.group) in seen:
+            raise ValueError(f"two relations into {r.dst} share the parameter group {r.group}")
+        seen.add((r.dst, r.group))
+        slots.setdefault(group_of_node(r.dst), {})[r.group] = None
+    return {g: tuple(s) for g, s in slots.items()}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,6 +379,8 @@ class HDGTLayer(nn.Module):
       hidden, num_heads, aggregator, mlp_ratio: see ``RelationBlock``.
       relations: the model's relations (``build_relations``).
       heterogeneous: per-node-type LayerNorm/NodeUpdate parameters (else shared).
+      typed_map_nodes: lanes and signs have their own LayerNorm/NodeUpdate parameters (else
+        one set, ``map``; see ``node_group``).
       plan: what this layer updates (``plan_layers``).
       edge_source: "previous" (the paper) or "updated"; see the module docstring.
       matmul_dtype: see ``RelationBlock``.
@@ -355,6 +395,7 @@ class HDGTLayer(nn.Module):
     edge_source: str = "updated"
     mlp_ratio: int = 1
     matmul_dtype: str = "float32"
+    typed_map_nodes: bool = True
 
     @nn.compact
     def __call__(
@@ -373,7 +414,9 @@ class HDGTLayer(nn.Module):
         Returns:
           The updated nodes (``plan.nodes``) and edges (``plan.update_edges``).
         """
-        group = (lambda t: t) if self.heterogeneous else (lambda t: SHARED)
+        group = functools.partial(
+            node_group, heterogeneous=self.heterogeneous, typed_map_nodes=self.typed_map_nodes
+        )
         by_name = {r.name: r for r in self.relations}
         aggregated = [by_name[n] for n in self.plan.aggregate]
         updated = [by_name[n] for n in self.plan.update_edges]
@@ -397,20 +440,27 @@ class HDGTLayer(nn.Module):
             )
             for g in dict.fromkeys(r.group for r in aggregated)
         }
-        aggs: dict[str, list[chex.Array]] = {}
+        aggs: dict[str, dict[str, chex.Array]] = {}
         edge_mlp_in: dict[str, chex.Array] = {}
         for r in aggregated:
             agg, z = blocks[r.group](normed[r.dst], edges[r.name], inputs[r.name])
-            aggs.setdefault(r.dst, []).append(agg)
+            aggs.setdefault(r.dst, {})[r.group] = agg
             if r.name in self.plan.update_edges:
                 edge_mlp_in[r.name] = z
+        slots = aggregate_slots(self.relations, group)
+
+        def node_aggs(t: str) -> list[chex.Array]:
+            zeros = jnp.zeros_like(nodes[t])
+            return [aggs[t].get(g, zeros) for g in slots[group(t)]]
 
         update_cls = NodeUpdate if self.aggregator == "attention" else GCNNodeUpdate
         updates = {
             g: update_cls(self.hidden, self.mlp_ratio, self.matmul_dtype, name=f"node_{g}")
             for g in dict.fromkeys(map(group, self.plan.nodes))
         }
-        new_nodes = {t: updates[group(t)](nodes[t], normed[t], aggs[t]) for t in self.plan.nodes}
+        new_nodes = {
+            t: updates[group(t)](nodes[t], normed[t], node_aggs(t)) for t in self.plan.nodes
+        }
 
         if self.edge_source == "previous":
             src_feats = normed
