@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 import tqdm
 
-from hdgt_jax.data import interaction
+from hdgt_jax.data import interaction, interaction_csv
 from hdgt_jax.types import AgentType, Lane, LaneType, Scene, Sign, SignType
 
 FORMATS = ("interaction",)
@@ -77,20 +77,8 @@ DEFAULT_LANE_WIDTH_M = 3.5
 BIKE_LANE_WIDTH_M = 1.5
 SHARE_M = 0.1  # a neighbour's facing bound within this is shared (one linestring)
 JOIN_M = 0.05  # a lane end and its successor's start closer than this are joined
-CSV_COLUMNS = (
-    "case_id",
-    "track_id",
-    "frame_id",
-    "timestamp_ms",
-    "agent_type",
-    "x",
-    "y",
-    "vx",
-    "vy",
-    "psi_rad",
-    "length",
-    "width",
-)
+# The challenge files' columns: the case, then what the loader requires, in the real order.
+CSV_COLUMNS = ("case_id", *interaction_csv.REQUIRED_COLUMNS)
 LANELET_SUBTYPES = {
     int(LaneType.FREEWAY): "highway",
     int(LaneType.BIKE_LANE): "bicycle_lane",
