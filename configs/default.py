@@ -1,6 +1,6 @@
 """Default configuration: HDGT on synthetic INTERACTION-like scenes, sized for a laptop CPU.
 
-``python train.py --workdir DIR`` with this file runs in 8 to 9 minutes on 2 CPU cores
+``python train.py --workdir DIR`` with this file runs in about 4.5 minutes on 2 CPU cores
 (preprocessing and compilation included) and ends far below the constant-velocity baseline
 it prints at the start (numbers in the README). Paper-sized runs override the model and
 data sections (hidden 128, 3-6 layers, batch 64, 30 epochs); dataset configs import this
