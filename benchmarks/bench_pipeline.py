@@ -35,24 +35,14 @@ import jax  # noqa: E402
 
 from configs import default, waymo  # noqa: E402
 from hdgt_jax import run_config, training  # noqa: E402
-from hdgt_jax.data import input_pipeline, pipeline  # noqa: E402
+from hdgt_jax.data import input_pipeline  # noqa: E402
 
 FIXTURES = REPO.parent / "shared" / "fixtures" / "waymo"
 
 
 def _split(config, workdir: str, split: str = "train"):
-    source = run_config.scene_source(config, split, workdir)
-    cfg = run_config.graph_config(config.data, source.num_history, source.num_future)
     wall, cpu = time.perf_counter(), time.process_time()
-    cached = pipeline.preprocess(
-        source,
-        cfg,
-        run_config.cache_dir(config, workdir),
-        split=split,
-        shard_size=config.data.shard_size,
-        progress=False,
-        log=lambda _: None,
-    )
+    _, cached = run_config.load_split(config, workdir, split, progress=False, log=lambda _: None)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     return cached, wall, cpu
 

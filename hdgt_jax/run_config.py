@@ -126,9 +126,19 @@ def scene_source(
 
 
 def load_split(
-    config: ml_collections.ConfigDict, workdir: str, split: str, *, progress: bool = True
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    split: str,
+    *,
+    progress: bool = True,
+    num_workers: int | None = None,
+    **preprocess_options: Any,
 ) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
-    """The scene source and the preprocessed (cached) graphs of a split."""
+    """The scene source and the preprocessed (cached) graphs of a split.
+
+    ``num_workers`` (default ``config.data.num_workers``) and ``preprocess_options``
+    (``runner``, ``beam_args``, ``log``) go to ``pipeline.preprocess``.
+    """
     source = scene_source(config, split, workdir)
     cfg = graph_config(config.data, source.num_history, source.num_future)
     cached = pipeline.preprocess(
@@ -137,9 +147,10 @@ def load_split(
         cache_dir(config, workdir),
         split=split,
         shard_size=config.data.shard_size,
-        num_workers=config.data.num_workers,
+        num_workers=config.data.num_workers if num_workers is None else num_workers,
         strict=config.data.get("strict", False),
         progress=progress,
+        **preprocess_options,
     )
     return source, cached
 

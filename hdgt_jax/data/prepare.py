@@ -24,7 +24,6 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from hdgt_jax import cli, run_config
-from hdgt_jax.data import pipeline
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Configuration file.", lock_config=True)
 _SPLIT = flags.DEFINE_multi_enum(
@@ -62,17 +61,12 @@ def prepare(
         raise ValueError("set --workdir or --config.data.cache_dir: where should the cache go?")
     summaries = []
     for split in splits:
-        source = run_config.scene_source(config, split, workdir)
-        cfg = run_config.graph_config(config.data, source.num_history, source.num_future)
-        cached = pipeline.preprocess(
-            source,
-            cfg,
-            run_config.cache_dir(config, workdir),
-            split=split,
-            shard_size=config.data.shard_size,
-            num_workers=config.data.num_workers if num_workers < 0 else num_workers,
-            strict=config.data.get("strict", False),
+        _, cached = run_config.load_split(
+            config,
+            workdir,
+            split,
             progress=progress,
+            num_workers=None if num_workers < 0 else num_workers,
             runner=runner,
             beam_args=beam_args,
         )
