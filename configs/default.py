@@ -98,6 +98,11 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.batch_size = 16  # global batch; a multiple of the device count
     config.train.num_epochs = 16
     config.train.num_steps = -1  # > 0 overrides num_epochs
+    # Minutes of wall-clock time (from the start, data preparation and compilation included)
+    # after which the run stops with a checkpoint and a final evaluation; the learning-rate
+    # schedule then follows the clock so that it decays to 0 at the limit, or at the last step
+    # when that comes first (0: off; the schedule follows the steps).
+    config.train.time_limit_minutes = 0.0
     config.train.eval_batch_size = 32
     config.train.log_every = 32
     config.train.eval_every = 192

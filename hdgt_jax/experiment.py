@@ -52,6 +52,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
     run after the current step with a checkpoint of that step and returns; a second signal
     interrupts.
 
+    With ``train.time_limit_minutes`` > 0 the run also stops, with a checkpoint and a final
+    evaluation, once that much wall-clock time has passed since this call (data preparation
+    and compilation included), and the learning-rate schedule follows the clock: after the
+    first step, the schedule's position is the larger of the step count and the share of the
+    time left at the first step that has passed, so the warm-up and the decay to 0 fit the
+    limit (or the step count, when that comes first). Such a run depends on the machine's
+    speed: it is seeded, but not step-for-step reproducible.
+
     Returns:
       The final train state (after a signal: the state of the stop step).
 
@@ -61,6 +69,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
       FloatingPointError: when a training loss or gradient turns non-finite; the state is not
         checkpointed and the last good checkpoint stays the latest.
     """
+    started = time.monotonic()
     workdir = run_config.check_workdir(workdir)
     run_config.validate_config(config)
     os.makedirs(workdir, exist_ok=True)
@@ -75,7 +84,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
             best_metric=run_config.BEST_METRIC,
         )
         try:
-            return _train(config, workdir, ckpts, chief, stop)
+            return _train(config, workdir, ckpts, chief, stop, started)
         finally:
             ckpts.wait()
             ckpts.close()
@@ -87,6 +96,7 @@ def _train(
     ckpts: Checkpoints,
     chief: bool,
     stop: _StopSignals,
+    started: float,
 ) -> Any:
     resuming = ckpts.latest_step() is not None
     if resuming:
@@ -154,6 +164,7 @@ def _train(
         val_split=val_split,
         baseline=baseline,
         stop=stop,
+        limit=_TimeLimit.from_config(config.train, started, sched.total_steps),
     )
     try:
         return loop.run(state, train_step, train_split, start_step, data_state)
@@ -178,6 +189,7 @@ class _Loop:
     val_split: pipeline.CachedSplit
     baseline: dict[str, float]
     stop: _StopSignals
+    limit: _TimeLimit | None = None
 
     def run(
         self,
@@ -217,11 +229,16 @@ class _Loop:
         stop = self.stop
         every_s = 60.0 * train.get("checkpoint_every_minutes", 0.0)
         last_save = time.monotonic()
+        limit = self.limit
+        if limit is not None:
+            bar.write(limit.describe())
         with feed, bar:
             step = start_step
             for batch_step, batch in feed:
                 if batch_step >= total:
                     break
+                if limit is not None:
+                    state = training.set_schedule_count(state, limit.count(batch_step))
                 state, step_metrics = train_step(state, batch, self.train_rng)
                 step = batch_step + 1  # the state now holds `step` updates
                 unchecked.append((step, step_metrics))
@@ -230,10 +247,14 @@ class _Loop:
                     # Leave the compilation out of scenes/s.
                     jax.block_until_ready(step_metrics["loss"])
                     tic, timed_steps = time.perf_counter(), 0
+                    if limit is not None:
+                        limit.first_step_done(step)
                 bar.update(1)
-                log = step % train.log_every == 0 or step == total
-                evaluate = step % train.eval_every == 0 or step == total
-                save = step % train.checkpoint_every == 0 or step == total
+                out_of_time = limit is not None and _agree(limit.expired())
+                final = step == total or out_of_time
+                log = step % train.log_every == 0 or final
+                evaluate = step % train.eval_every == 0 or final
+                save = step % train.checkpoint_every == 0 or final
                 stopping = _agree(stop.received is not None)
                 if every_s > 0 and _agree(time.monotonic() - last_save >= every_s):
                     save = True
@@ -278,6 +299,13 @@ class _Loop:
                     bar.write(
                         f"stopped by {stop.received} after step {step}: checkpoint written to "
                         f"{self.ckpts.directory}; run the same command to resume"
+                    )
+                    break
+                if out_of_time:
+                    self.ckpts.wait()
+                    bar.write(
+                        f"time limit of {limit.limit_s / 60:g} min reached after step {step} "
+                        f"of {total}: checkpoint written to {self.ckpts.directory}"
                     )
                     break
                 if log or evaluate or save:  # exclude evaluation and saving from scenes/s
@@ -375,6 +403,52 @@ class _Loop:
             self.ckpts.save(step, state, extra)
         if val is not None:
             self.ckpts.save_if_best(step, state, extra, val["overall"])
+
+
+class _TimeLimit:
+    """``train.time_limit_minutes``: when the run stops, and where the learning-rate schedule
+    stands at each update (see ``train_and_evaluate``)."""
+
+    def __init__(self, started: float, limit_s: float, total_steps: int):
+        self.deadline = started + limit_s
+        self.limit_s = limit_s
+        self.total = total_steps
+        self._first: tuple[float, float] | None = None  # (time, schedule share) after step 1
+
+    @classmethod
+    def from_config(
+        cls, train: ml_collections.ConfigDict, started: float, total_steps: int
+    ) -> _TimeLimit | None:
+        minutes = train.get("time_limit_minutes", 0.0)
+        return cls(started, 60.0 * minutes, total_steps) if minutes > 0 else None
+
+    def describe(self) -> str:
+        left = (self.deadline - time.monotonic()) / 60
+        return (
+            f"time limit {self.limit_s / 60:g} min ({left:.1f} min left): the learning-rate "
+            f"schedule follows the clock and ends at the limit or at step {self.total}, "
+            "whichever comes first"
+        )
+
+    def first_step_done(self, step: int) -> None:
+        self._first = (time.monotonic(), step / self.total)
+
+    def count(self, step: int) -> int:
+        """The schedule position of the update after ``step`` updates: the step until the
+        first step is done (its compilation), then the clock's position when that is
+        further along; below ``total`` (the last update keeps a learning rate above 0)."""
+        if self._first is not None:
+            t1, share1 = self._first
+            frac = (time.monotonic() - t1) / max(self.deadline - t1, 1e-9)
+            share = share1 + (1.0 - share1) * min(max(frac, 0.0), 1.0)
+            step = max(step, int(share * self.total))
+        count = min(step, self.total - 1)
+        if jax.process_count() > 1:  # every host applies process 0's value
+            count = int(multihost_utils.broadcast_one_to_all(np.asarray(count, np.int32)))
+        return count
+
+    def expired(self) -> bool:
+        return time.monotonic() >= self.deadline
 
 
 class _StopSignals:

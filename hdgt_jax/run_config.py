@@ -39,6 +39,7 @@ RESUMABLE_FIELDS = (
     "data.num_test_scenes",
     "train.num_steps",
     "train.num_epochs",
+    "train.time_limit_minutes",
     "train.eval_batch_size",
     "train.log_every",
     "train.eval_every",
@@ -283,6 +284,10 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
     for name in ("log_every", "eval_every", "checkpoint_every", "keep_checkpoints"):
         if train[name] < 1:
             raise ValueError(f"train.{name} must be >= 1, got {train[name]}")
+    if train.get("time_limit_minutes", 0) < 0:
+        raise ValueError(
+            f"train.time_limit_minutes must be >= 0 (0: off), got {train.time_limit_minutes}"
+        )
     if train.get("checkpoint_every_minutes", 0) < 0:
         raise ValueError(
             f"train.checkpoint_every_minutes must be >= 0 (0: off), got "

@@ -16,6 +16,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax.training import train_state
 
@@ -140,6 +141,45 @@ def _learning_rate(opt_state: optax.OptState) -> chex.Array | None:
     return optax.tree_utils.tree_get(
         opt_state, "learning_rate", filtering=lambda _, value: isinstance(value, jax.Array)
     )
+
+
+def set_schedule_count(state: TrainState, count: int) -> TrainState:
+    """``state`` whose next update takes the learning rate ``schedule(count)`` (of
+    ``make_optimizer``) instead of ``schedule(updates so far)``: how a time-limited run makes
+    its schedule follow the clock. Adam's own step count (bias correction) is untouched, and
+    the state keeps its tree, dtypes and shardings, so the train step does not recompile.
+
+    Raises:
+      ValueError: the optimizer has no scheduled learning rate (not ``make_optimizer``'s).
+    """
+    found = []
+
+    def replace(node):
+        if isinstance(node, optax.InjectStatefulHyperparamsState) and (
+            "learning_rate" in node.hyperparams_states
+        ):
+            old = node.hyperparams_states["learning_rate"]
+            new = jax.device_put(np.asarray(count, old.count.dtype), old.count.sharding)
+            found.append(True)
+            return node._replace(
+                hyperparams_states={
+                    **node.hyperparams_states,
+                    "learning_rate": old._replace(count=new),
+                }
+            )
+        return node
+
+    opt_state = jax.tree.map(
+        replace,
+        state.opt_state,
+        is_leaf=lambda n: isinstance(n, optax.InjectStatefulHyperparamsState),
+    )
+    if not found:
+        raise ValueError(
+            "set_schedule_count: the optimizer state has no scheduled learning rate "
+            "(build the optimizer with training.make_optimizer)"
+        )
+    return state.replace(opt_state=opt_state)
 
 
 def _forward(apply_fn: Callable, params, batch: Batch) -> tuple[chex.Array, chex.Array]:

@@ -17,7 +17,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from configs import tiny
+from configs import mlp_baseline, tiny
 from hdgt_jax import evaluation, experiment
 from hdgt_jax.data import pipeline
 from tests.conftest import run_script
@@ -172,3 +172,53 @@ def test_interval_fields_are_checked(tmp_path):
     config.train.eval_every = 0
     with pytest.raises(ValueError, match="train.eval_every must be >= 1, got 0"):
         experiment.train_and_evaluate(config, str(tmp_path / "run"))
+
+
+def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(trained, tmp_path):
+    # The map-free MLP on the tiny data: it compiles in a second, so most of the limit trains.
+    workdir, _, _ = trained
+    config = tiny.get_config()
+    config.model = mlp_baseline.get_config().model
+    config.model.num_modes = tiny.get_config().model.num_modes
+    config.data.cache_dir = str(workdir / "cache")
+    total = 1_000_000  # far more steps than fit: the clock ends the run
+    config.train.num_steps = total
+    config.train.time_limit_minutes = 0.25
+    config.train.log_every = 10
+    config.train.eval_every = 100_000
+    config.train.checkpoint_every = 100_000
+    config.train.num_eval_plot_scenes = 0
+    run = tmp_path / "timed"
+    state = experiment.train_and_evaluate(config, str(run))
+    stopped_at = int(state.step)
+    assert 50 < stopped_at < total
+    assert _steps(run) == [stopped_at]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == stopped_at and "val/overall/minADE" in rows[-1]
+    lrs = [r["train/lr"] for r in rows if "train/lr" in r]
+    peak = config.optim.learning_rate
+    # The schedule followed the clock, not the steps: by the stop it had decayed (almost) to
+    # 0, while the step count alone would have kept it at the peak.
+    assert lrs[-1] < 0.05 * peak
+    top = int(np.argmax(lrs))
+    assert lrs[top] > 0.5 * peak
+    assert all(b <= a for a, b in zip(lrs[top:], lrs[top + 1 :], strict=False))
+
+
+def test_time_limit_schedule_follows_the_clock(monkeypatch):
+    now = [100.0]
+    monkeypatch.setattr(experiment.time, "monotonic", lambda: now[0])
+    config = tiny.get_config()
+    assert experiment._TimeLimit.from_config(config.train, 0.0, 100) is None  # off by default
+    config.train.time_limit_minutes = 1.0
+    limit = experiment._TimeLimit.from_config(config.train, 100.0, 1000)
+    now[0] = 120.0  # data preparation and compilation took 20 s of the 60
+    assert limit.count(0) == 0  # the steps count until the first step is done
+    limit.first_step_done(1)
+    assert limit.count(1) == 1
+    now[0] = 140.0  # half the time left at the first step
+    assert limit.count(5) == int((0.001 + 0.999 * 0.5) * 1000)
+    assert limit.count(900) == 900  # the steps, when they are further along
+    assert not limit.expired()
+    now[0] = 170.0
+    assert limit.expired() and limit.count(600) == 999  # never the schedule's 0 at the end

@@ -10,6 +10,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from hdgt_jax import metrics, training
@@ -115,6 +116,29 @@ def test_gradient_is_clipped_to_global_norm():
     (adam_state, *_) = state[1].inner_state
     # Adam's first moment after one step is (1 - b1) * clipped gradient.
     np.testing.assert_allclose(adam_state.mu["w"], [1.0, 0, 0, 0], rtol=1e-6)
+
+
+def test_set_schedule_count_moves_only_the_learning_rate_schedule():
+    tx, schedule = training.make_optimizer(1e-3, 0.0, warmup_steps=2, total_steps=10)
+    params = {"w": jnp.ones(3)}
+    state = training.TrainState.create(apply_fn=None, params=params, tx=tx)
+    grads = {"w": jnp.full(3, 0.5)}
+    state = state.apply_gradients(grads=grads)  # update 1: schedule(0) = 0
+    moved = training.set_schedule_count(state, 7)
+    assert jax.tree.structure(moved) == jax.tree.structure(state)
+    for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(state), strict=True):
+        assert np.asarray(a).dtype == np.asarray(b).dtype and np.shape(a) == np.shape(b)
+    after, plain = moved.apply_gradients(grads=grads), state.apply_gradients(grads=grads)
+    lr = lambda s: float(s.opt_state[1].hyperparams["learning_rate"])  # noqa: E731
+    np.testing.assert_allclose(lr(after), schedule(7), rtol=1e-6)
+    np.testing.assert_allclose(lr(plain), schedule(1), rtol=1e-6)
+    # Adam's bias correction still counts real updates; the schedule goes on from 8.
+    assert int(after.opt_state[1].inner_state[0].count) == 2
+    np.testing.assert_allclose(lr(after.apply_gradients(grads=grads)), schedule(8), rtol=1e-6)
+    with pytest.raises(ValueError, match="no scheduled learning rate"):
+        training.set_schedule_count(
+            training.TrainState.create(apply_fn=None, params=params, tx=optax.sgd(1e-3)), 3
+        )
 
 
 # ----------------------------------------------------------------------------------------

@@ -5,8 +5,10 @@ and seeds on the config's train split, evaluated on its val split.
       [--variants full,gcn,...] [--config configs/X.py] [--config.a.b=v]
 
 Each run is ``experiment.train_and_evaluate`` with the variant's config overrides (``VARIANTS``)
-in a process of its own, which sends itself SIGTERM when the budget is spent (counted from the
-process start, so start-up and compilation count against it): the training loop answers with a
+in a process of its own, with the budget as its ``train.time_limit_minutes`` (counted from the
+process start, so start-up and compilation count against it): every run's learning-rate
+schedule follows the clock and decays to 0 when its budget is spent, whatever its speed; the
+process also sends itself SIGTERM at that moment as a backstop. The training loop stops with a
 checkpoint of that step and returns, and the same process scores the latest checkpoint with
 ``evaluation.evaluate`` (for the MLP baseline the same numbers as ``evaluate.py --baseline
 mlp``). The constant-velocity baseline needs no training and is scored in the sweep's own
@@ -635,13 +637,18 @@ def run_one(run_dir: str, launched_at: float, budget_s: float) -> int:
     with open(os.path.join(run_dir, SPEC_FILE)) as f:
         spec = json.load(f)
     config = ml_collections.ConfigDict(spec["config"])
-    with _Budget(launched_at + budget_s) as budget:
+    deadline = launched_at + budget_s
+    # The learning-rate schedule follows the clock and decays to 0 at the budget's end
+    # (``train.time_limit_minutes``); the budget signal stays as the backstop.
+    config.train.time_limit_minutes = max(deadline - time.time(), 1e-3) / 60.0
+    with _Budget(deadline) as budget:
         state = experiment.train_and_evaluate(config, run_dir)
     wall = time.time() - launched_at
     steps = int(np.asarray(state.step))
     _, train_split = run_config.load_split(config, run_dir, "train", progress=False)
     total = run_config.schedule(config, len(train_split)).total_steps
-    reason = "schedule" if steps >= total else "budget" if budget.fired else "interrupted"
+    spent = budget.fired or time.time() >= deadline
+    reason = "schedule" if steps >= total else "budget" if spent else "interrupted"
     outcome = {"steps": steps, "total_steps": total, "stop_reason": reason, "wall_clock_s": wall}
     if reason == "interrupted":
         _write_json(os.path.join(run_dir, OUTCOME_FILE), outcome)
