@@ -20,7 +20,7 @@ import os
 import numpy as np
 import pytest
 
-from hdgt_jax.data import export, interaction, lanelet_map, pipeline, synthetic
+from hdgt_jax.data import export, interaction, lanelet_map, synthetic
 from hdgt_jax.types import AgentType, Lane, LaneType, SignType
 from tests.conftest import run_script
 
@@ -30,14 +30,16 @@ OSM_PRECISION = 1e-5  # m; lat/lon with 11 decimals hold about 1e-6 m
 CENTERLINE_TOLERANCE = 0.01  # m; see the module docstring
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory, subprocess_env):
-    """(directory, export.json) of a small export through the command line."""
+@pytest.fixture(scope="module", params=export.SIMULATORS)
+def exported(request, tmp_path_factory, subprocess_env):
+    """(directory, export.json) of a small export through the command line, of each
+    simulator."""
     out = tmp_path_factory.mktemp("export") / "interaction"
     proc = run_script(
         "-m",
         "hdgt_jax.data.export",
         "--format=interaction",
+        f"--simulator={request.param}",
         f"--out={out}",
         f"--num-scenes={NUM_TRAIN}",
         f"--num-val-scenes={NUM_VAL}",
@@ -53,8 +55,12 @@ def exported(tmp_path_factory, subprocess_env):
 def _pairs(out, manifest, split: str):
     """(loaded scene, generated scene moved like the export, case) for every case of a split."""
     source = interaction.open_split(str(out), split, 0)
-    stream = pipeline.SyntheticSource(
-        split, manifest["num_scenes"][split], manifest["seed"], manifest["preset"]
+    stream = export.scene_source(
+        manifest["simulator"],
+        split,
+        manifest["num_scenes"][split],
+        manifest["seed"],
+        manifest["preset"],
     )
     cases = {(c["scenario"], c["case_id"]): c for c in manifest["cases"] if c["split"] == split}
     assert len(source) == len(cases)

@@ -3,7 +3,7 @@ recipes that must work on data read from files.
 
   python -m hdgt_jax.data.export --format interaction --out DIR [--num-scenes N]
       [--num-val-scenes M] [--num-scenarios S] [--seed SEED] [--preset interaction]
-      [--track-to-predict]
+      [--simulator synthetic|kinematic] [--track-to-predict]
 
 ``--format interaction`` writes the INTERACTION challenge layout that
 ``hdgt_jax.data.interaction.open_split`` reads (``shared/docs/DATA_FORMATS.md`` §1):
@@ -11,8 +11,11 @@ recipes that must work on data read from files.
 and ``DIR/export.json`` (what was written and how; see ``export_interaction``).
 
 Scenes are scenes ``0 .. N-1`` of the synthetic stream ``(split, seed)`` of a generator preset,
-exactly as a synthetic training run sees them (``pipeline.SyntheticSource``). The k-th scene
-written in a split becomes case ``k // S + 1`` of scenario ``SCENARIO_NAME.format(k % S)``.
+exactly as a synthetic training run sees them (``pipeline.SyntheticSource``), or with
+``--simulator kinematic`` of the independent simulator ``hdgt_jax.data.kinematic`` (other
+roads, driver models and noise: for checking that a recipe is not tuned to one generator).
+The k-th scene written in a split becomes case ``k // S + 1`` of scenario
+``SCENARIO_NAME.format(k % S)``.
 
 * **Maps**: a scenario has one map, as in the real data, so each of its cases (train and val)
   gets a tile of its own: the case's scene is translated (not rotated) so that the centre of
@@ -67,6 +70,7 @@ from hdgt_jax.data import interaction, interaction_csv
 from hdgt_jax.types import AgentType, Lane, LaneType, Scene, Sign, SignType
 
 FORMATS = ("interaction",)
+SIMULATORS = ("synthetic", "kinematic")
 SPLITS = ("train", "val")
 SCENARIO_NAME = "SYN_Scenario{}"
 TILE_SPACING_M = 1000.0
@@ -440,6 +444,21 @@ def add_sign(writer: _MapWriter, sign: Sign, sign_id: int, counts: dict[str, int
 # ----------------------------------------------------------------------------------------
 
 
+def scene_source(simulator: str, split: str, num_scenes: int, seed: int, preset: str):
+    """The scenes ``0 .. num_scenes - 1`` of a simulator's ``(split, seed)`` stream:
+    ``synthetic`` (the generator a synthetic training run sees, with ``preset``) or
+    ``kinematic`` (``hdgt_jax.data.kinematic``, an independent simulator; no presets)."""
+    if simulator == "kinematic":
+        from hdgt_jax.data import kinematic
+
+        if preset != "interaction":
+            raise ValueError(f"--preset={preset!r}: the kinematic simulator has no presets")
+        return kinematic.KinematicSource(split, num_scenes, seed)
+    if simulator != "synthetic":
+        raise ValueError(f"--simulator={simulator!r}: unknown; known: {list(SIMULATORS)}")
+    return synthetic_source(split, num_scenes, seed, preset)
+
+
 def synthetic_source(split: str, num_scenes: int, seed: int, preset: str):
     """The synthetic scenes a training run with this preset and seed sees; checks that they
     have the INTERACTION case's steps."""
@@ -467,6 +486,7 @@ def export_interaction(
     preset: str = "interaction",
     track_to_predict: bool = False,
     progress: bool = True,
+    simulator: str = "synthetic",
 ) -> dict[str, Any]:
     """Writes the INTERACTION layout into ``out_dir`` (module docstring) and returns the
     content of its ``export.json``: the arguments, ``cases`` (split, scenario, case_id, tile,
@@ -486,8 +506,8 @@ def export_interaction(
             "give an empty or new directory"
         )
     sources = {
-        "train": synthetic_source("train", num_scenes, seed, preset),
-        "val": synthetic_source("val", num_val_scenes, seed, preset),
+        "train": scene_source(simulator, "train", num_scenes, seed, preset),
+        "val": scene_source(simulator, "val", num_val_scenes, seed, preset),
     }
     names = [SCENARIO_NAME.format(j) for j in range(num_scenarios)]
     # Nodes and bound linestrings are numbered after the last tile's id block.
@@ -545,6 +565,7 @@ def export_interaction(
             writer.write(os.path.join(out_dir, "maps", f"{scenario}.osm"))
     manifest = {
         "format": "interaction",
+        "simulator": simulator,
         "preset": preset,
         "seed": seed,
         "num_scenes": {"train": num_scenes, "val": num_val_scenes},
@@ -581,6 +602,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="Synthetic stream seed.")
     parser.add_argument("--preset", default="interaction", help="Synthetic generator preset.")
     parser.add_argument(
+        "--simulator",
+        default="synthetic",
+        choices=SIMULATORS,
+        help="synthetic: the training generator; kinematic: an independent simulator.",
+    )
+    parser.add_argument(
         "--track-to-predict",
         action="store_true",
         help="Add a track_to_predict column with the generator's targets.",
@@ -596,6 +623,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             seed=args.seed,
             preset=args.preset,
             track_to_predict=args.track_to_predict,
+            simulator=args.simulator,
         )
         written = {s: sum(c["split"] == s for c in manifest["cases"]) for s in SPLITS}
         print(
