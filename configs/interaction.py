@@ -5,6 +5,13 @@
 DIR holds ``maps/<Scenario>.osm``, ``train/<Scenario>_train.csv`` and ``val/<Scenario>_val.csv``
 (``hdgt_jax/data/interaction.py``). ``--config.data.num_train_scenes=N`` limits a quick run to
 the first N cases. Padding: see the coverage table in the README (sized from real scenes).
+
+The recipe is time-boxed for a first run on a small set (a few hundred to a few thousand
+cases): it stops after ``train.time_limit_minutes`` = 15 minutes (or 30 epochs, whichever
+comes first) with its learning-rate schedule decayed to 0 at that point, and leaves a
+checkpoint and a val evaluation. ``--config.train.time_limit_minutes=0`` trains the 30 epochs
+whatever they take (the whole dataset); the time counts from the start of ``train.py``, graph
+building included (``python -m hdgt_jax.data.prepare`` builds the graphs beforehand).
 """
 
 import ml_collections
@@ -30,6 +37,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.max_in_edges.agent2sign = 6
     config.model.num_layers = 3
     config.train.num_epochs = 30
+    config.train.time_limit_minutes = 15.0
     config.train.eval_every = 1000
     config.train.checkpoint_every = 1000
     return config

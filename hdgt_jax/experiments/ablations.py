@@ -773,10 +773,11 @@ def format_markdown(results: Mapping[str, Any]) -> str:
         "# Ablation sweep",
         "",
         f"Val split; every training run had {results['budget_minutes']:g} min of wall-clock "
-        f"(start-up and compilation included); seeds {results['seeds']}; mean ± sample "
-        "standard deviation over the seeds.",
+        f"(start-up and compilation included), its learning-rate schedule decaying to 0 at "
+        f"the budget's end; seeds {results['seeds']}; mean ± sample standard deviation over "
+        "the seeds.",
         "",
-        f"| variant | what changes | runs | steps of schedule | minADE (m) | minFDE (m) | {mr} | "
+        f"| variant | what changes | runs | steps in budget | minADE (m) | minFDE (m) | {mr} | "
         "brier-minFDE | targets |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -797,7 +798,7 @@ def format_markdown(results: Mapping[str, Any]) -> str:
         targets = "/".join(str(n) for n in o.get("num_targets", []))
         steps = ""
         if ok and v["kind"] != "constant_velocity":
-            steps = f"{_cell(s['steps'], 0)} of {max(r['total_steps'] for r in ok)}"
+            steps = _cell(s["steps"], 0)
         lines.append(
             f"{head} {runs} | {steps} | {_cell(o.get('minADE'))} | {_cell(o.get('minFDE'))} | "
             f"{_cell(o.get('MR'))} | {_cell(o.get('brier_minFDE'))} | {targets} |"
