@@ -174,8 +174,19 @@ def test_interval_fields_are_checked(tmp_path):
         experiment.train_and_evaluate(config, str(tmp_path / "run"))
 
 
-def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(trained, tmp_path):
-    # The map-free MLP on the tiny data: it compiles in a second, so most of the limit trains.
+def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
+    trained, tmp_path, monkeypatch
+):
+    # The map-free MLP on the tiny data. The limit is set to end 10 s after the first step
+    # (whatever the start-up took on a loaded machine); the unit test above covers a limit
+    # counted from the start.
+    first_step_done = experiment._TimeLimit.first_step_done
+
+    def ten_seconds_after_the_first_step(self, step):
+        self.deadline = experiment.time.monotonic() + 10.0
+        first_step_done(self, step)
+
+    monkeypatch.setattr(experiment._TimeLimit, "first_step_done", ten_seconds_after_the_first_step)
     workdir, _, _ = trained
     config = tiny.get_config()
     config.model = mlp_baseline.get_config().model
