@@ -39,7 +39,6 @@ import importlib.util
 import json
 import math
 import os
-import resource
 import statistics
 import sys
 import time
@@ -51,7 +50,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from hdgt_jax import inference, run_config, training
+from hdgt_jax import host_memory, inference, run_config, training
 from hdgt_jax.data import pipeline, synthetic
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
@@ -388,6 +387,8 @@ def run(
     start = time.perf_counter()
     compiled_step = step.lower(state, batch, rng).compile()
     compile_train = time.perf_counter() - start
+    host_memory.release_freed_memory()  # as the training loop does (host_memory)
+    rss = {"after_train_compile_mb": host_memory.current_rss_mb()}
     flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
 
     def train_once():
@@ -397,11 +398,14 @@ def run(
 
     train_once()  # warm-up
     train_times = _timed(train_once, repeats)
+    peak_before_predict = host_memory.peak_rss_mb()
 
     predict = inference.make_predict_fn(model)
     start = time.perf_counter()
     compiled_predict = predict.lower(state.params, batch).compile()
     compile_predict = time.perf_counter() - start
+    rss["after_train_steps_mb"] = peak_before_predict
+    host_memory.release_freed_memory()
     jax.block_until_ready(compiled_predict(state.params, batch))
     infer_times = _timed(lambda: compiled_predict(state.params, batch), repeats)
 
@@ -425,7 +429,11 @@ def run(
         "infer_s_per_scene": statistics.median(infer_times) / batch_size,
         "train_scenes_per_s": batch_size / median_train,
         "infer_scenes_per_s": batch_size / statistics.median(infer_times),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": host_memory.peak_rss_mb(),
+        # The process's resident memory after the train step's compilation (freed compiler
+        # memory returned) and its peak up to the end of the timed train steps.
+        "rss_after_train_compile_mb": rss["after_train_compile_mb"],
+        "peak_rss_train_mb": rss["after_train_steps_mb"],
         "gflops_per_step": flops / 1e9,
         "achieved_gflops": achieved,
         "matmul_dtype": dtype,
@@ -463,7 +471,9 @@ def format_report(r: Mapping[str, Any]) -> str:
         f"{r['matmul_peak_gflops']:.1f} GFLOP/s ({100 * r['fraction_of_f32_peak']:.0f} % of it), "
         f"bf16 {r['matmul_peak_bf16_gflops']:.1f} GFLOP/s "
         f"({100 * r['achieved_gflops'] / r['matmul_peak_bf16_gflops']:.0f} %)",
-        f"peak RSS {r['peak_rss_mb']:.0f} MB",
+        f"peak RSS {r['peak_rss_mb']:.0f} MB (up to the end of the train steps "
+        f"{r['peak_rss_train_mb']:.0f} MB; after the train step's compilation "
+        f"{r['rss_after_train_compile_mb']:.0f} MB)",
         "padding efficiency (real / padded): "
         + ", ".join(
             f"{k} {v:.2f}"

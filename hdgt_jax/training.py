@@ -20,7 +20,7 @@ import numpy as np
 import optax
 from flax.training import train_state
 
-from hdgt_jax import losses, metrics
+from hdgt_jax import host_memory, losses, metrics
 from hdgt_jax.model import batching
 from hdgt_jax.types import Batch, EdgeType, SceneGraph
 
@@ -65,9 +65,17 @@ def make_optimizer(
         schedule = optax.join_schedules([warmup, decay], boundaries=[warmup_steps])
     else:
         schedule = decay
-    tx = optax.chain(
-        optax.clip_by_global_norm(clip_norm),
-        optax.inject_hyperparams(optax.adamw)(learning_rate=schedule, weight_decay=weight_decay),
+    # On one flat vector of all parameters (``optax.flatten``): per leaf, the clipping and
+    # AdamW of a few hundred parameter arrays were half of the train step's program (its
+    # compile time and compile memory; ``benchmarks/NOTES.md``). Same arithmetic; the
+    # moments are flat vectors in the state.
+    tx = optax.flatten(
+        optax.chain(
+            optax.clip_by_global_norm(clip_norm),
+            optax.inject_hyperparams(optax.adamw)(
+                learning_rate=schedule, weight_decay=weight_decay
+            ),
+        )
     )
     return tx, schedule
 
@@ -97,10 +105,17 @@ def create_train_state(
         # The initialiser runs once per run, and its hundreds of random draws make it the
         # most expensive program to compile after the train step: on the CPU, compile it
         # without backend optimisation (about 2.5x faster to compile; same distribution,
-        # values may differ from an optimised build in the last bits).
+        # values may differ from an optimised build in the last bits), and with XLA's
+        # classic loop emitters, whose compilation needs a fraction of the memory of the
+        # fusion emitters' (the initialiser's compile peak: about 400 MB less).
         cpu = jax.default_backend() == "cpu"
-        options = {"xla_backend_optimization_level": 0} if cpu else {}
+        options = (
+            {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+            if cpu
+            else {}
+        )
         variables = init.lower(rng, scene).compile(compiler_options=options)(rng, scene)
+        host_memory.release_freed_memory()
     return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx)
 
 
@@ -182,6 +197,15 @@ def set_schedule_count(state: TrainState, count: int) -> TrainState:
     return state.replace(opt_state=opt_state)
 
 
+def global_norm(tree) -> chex.Array:
+    """The L2 norm of all leaves together, from one concatenated vector: one reduction
+    instead of a square, a sum and an add per leaf (about a thousand kernels of the train
+    step for a few hundred parameter arrays); XLA shares the concatenation with
+    ``optax.flatten``'s in the optimizer."""
+    flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(tree)])
+    return jnp.sqrt(jnp.sum(jnp.square(flat)))
+
+
 def _forward(apply_fn: Callable, params, batch: Batch) -> tuple[chex.Array, chex.Array]:
     """Per-scene model over the batch: traj [B, A, K, F, 2], logits [B, A, K]."""
     return batching.apply_batch(apply_fn, params, batch)
@@ -241,7 +265,7 @@ def make_train_step(
         state = state.apply_gradients(grads=grads)
         step_metrics = {
             **out,
-            "grad_norm": optax.tree.norm(grads),
+            "grad_norm": global_norm(grads),
             "accumulators": _accumulate(traj, logits, batch, miss_threshold_m),
         }
         learning_rate = _learning_rate(state.opt_state)

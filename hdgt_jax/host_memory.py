@@ -1,0 +1,58 @@
+"""The process's resident memory: what a compilation leaves behind, and its peak.
+
+XLA frees its compiler's working memory when a compilation ends, but glibc's allocator keeps
+the freed pages of its per-thread arenas mapped, so a process that has compiled a large
+program stays about a gigabyte above what it uses (``benchmarks/NOTES.md``). The train
+step's buffers are fresh mappings on top of that, so the peak is the sum.
+``release_freed_memory`` hands those free pages back (``malloc_trim``); call it after a large
+compilation and before the program first runs. Elsewhere than glibc it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import gc
+import resource
+import sys
+
+
+@functools.cache
+def _malloc_trim():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return trim
+
+
+def release_freed_memory() -> bool:
+    """Returns memory that is free in the allocator's heaps to the OS; True if it could."""
+    gc.collect()
+    trim = _malloc_trim()
+    if trim is None:
+        return False
+    trim(0)
+    return True
+
+
+def current_rss_mb() -> float:
+    """Resident memory now (Linux: ``/proc/self/statm``; elsewhere the peak)."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+    except OSError:
+        return peak_rss_mb()
+    return pages * resource.getpagesize() / 2**20
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes vs KiB
