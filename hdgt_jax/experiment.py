@@ -27,7 +27,7 @@ import numpy as np
 import tqdm
 from jax.experimental import multihost_utils
 
-from hdgt_jax import evaluation, run_config, training, viz
+from hdgt_jax import evaluation, host_memory, run_config, training, viz
 from hdgt_jax import metrics as metrics_lib
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import input_pipeline, pipeline
@@ -232,6 +232,7 @@ class _Loop:
         limit = self.limit
         if limit is not None:
             bar.write(limit.describe())
+        compiled = None
         with feed, bar:
             step = start_step
             for batch_step, batch in feed:
@@ -239,7 +240,9 @@ class _Loop:
                     break
                 if limit is not None:
                     state = training.set_schedule_count(state, limit.count(batch_step))
-                state, step_metrics = train_step(state, batch, self.train_rng)
+                if compiled is None:
+                    compiled = _compile(train_step, state, batch, self.train_rng)
+                state, step_metrics = compiled(state, batch, self.train_rng)
                 step = batch_step + 1  # the state now holds `step` updates
                 unchecked.append((step, step_metrics))
                 timed_steps += 1
@@ -476,6 +479,19 @@ class _StopSignals:
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+
+
+def _compile(step_fn: Any, *args: Any) -> Any:
+    """The train step compiled ahead of its first run for these arguments, with the
+    compiler's freed memory handed back to the OS before that run: otherwise the step's
+    buffers come on top of it, about a gigabyte more at the peak (``host_memory``). A step
+    that is not a jitted function is returned as it is."""
+    lower = getattr(step_fn, "lower", None)
+    if lower is None:
+        return step_fn
+    compiled = lower(*args).compile()
+    host_memory.release_freed_memory()
+    return compiled
 
 
 def _agree(flag: bool) -> bool:

@@ -1,10 +1,14 @@
 """The benchmark's reference workload W has exactly the real counts it claims (no timings
 here: speed numbers come from ``python -m hdgt_jax.benchmark``)."""
 
+import ctypes
+import gc
+import sys
+
 import numpy as np
 import pytest
 
-from hdgt_jax import benchmark
+from hdgt_jax import benchmark, host_memory
 from hdgt_jax.types import AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -60,3 +64,20 @@ def test_train_step_flops_count_every_scanned_layer():
         config.num_layers = layers
         flops[layers] = benchmark.train_step_flops(config, gf.Sizes().future, batch)
     assert flops[3] < flops[4] < 2 * flops[3]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim")
+def test_release_freed_memory_returns_a_fragmented_heap_to_the_os():
+    """What a finished compilation leaves: many freed heap blocks below a live one. They stay
+    resident until ``release_freed_memory`` hands them back."""
+    blocks = [ctypes.create_string_buffer(64 * 1024) for _ in range(3000)]  # ~190 MB
+    for b in blocks:
+        ctypes.memset(b, 1, len(b))  # touch every page
+    keep = blocks[-1]
+    del blocks
+    gc.collect()
+    before = host_memory.current_rss_mb()
+    assert host_memory.release_freed_memory()
+    after = host_memory.current_rss_mb()
+    assert before - after > 100, (before, after)
+    del keep

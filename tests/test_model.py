@@ -25,7 +25,7 @@ from hdgt_jax.model import batching
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder
 from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
-from hdgt_jax.model.layers import Dense, bf16_matmul
+from hdgt_jax.model.layers import Dense, LayerNorm, bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -510,6 +510,29 @@ def test_dense_equals_flax_dense_with_the_same_parameters(width):
     np.testing.assert_allclose(
         ours.apply(params, x), flax_dense.apply(params, x), rtol=1e-6, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("shape", [(9, 16), (5, 7, 128)])
+def test_layer_norm_equals_flax_layer_norm_in_value_and_gradient(shape):
+    """layers.LayerNorm (lean backward pass) is nn.LayerNorm: same parameter tree, outputs and
+    gradients for the input, scale and bias, also for rows of a constant value."""
+    x = jax.random.normal(jax.random.key(0), shape) * 3.0 + 1.0
+    x = x.at[0].set(2.5)  # a constant row: zero variance
+    ours, reference = LayerNorm(), nn.LayerNorm()
+    params = reference.init(jax.random.key(1), x)
+    chex.assert_trees_all_equal_structs(params, ours.init(jax.random.key(1), x))
+    params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.key(2), p.shape), params)
+    weights = jax.random.normal(jax.random.key(3), shape)
+
+    def loss(module):
+        return lambda p, x: jnp.sum(jnp.sin(module.apply(p, x)) * weights)
+
+    np.testing.assert_allclose(ours.apply(params, x), reference.apply(params, x), atol=2e-5)
+    got = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(params, x)
+    want = jax.jit(jax.grad(loss(reference), argnums=(0, 1)))(params, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3 * float(np.abs(b).max()))
 
 
 def test_relative_edges_are_the_source_inputs_encoded_in_the_destination_frame():

@@ -110,12 +110,44 @@ def test_optimizer_rejects_bad_arguments(kwargs, field):
 
 def test_gradient_is_clipped_to_global_norm():
     tx, _ = training.make_optimizer(1e-3, 0.0, 1, 10, clip_norm=10.0)
-    params = {"w": jnp.zeros(4)}
-    grads = {"w": jnp.array([100.0, 0.0, 0.0, 0.0])}
+    params = {"a": jnp.zeros(3), "w": jnp.zeros(4)}
+    grads = {"a": jnp.zeros(3), "w": jnp.array([100.0, 0.0, 0.0, 0.0])}
     _, state = tx.update(grads, tx.init(params), params)
     (adam_state, *_) = state[1].inner_state
-    # Adam's first moment after one step is (1 - b1) * clipped gradient.
-    np.testing.assert_allclose(adam_state.mu["w"], [1.0, 0, 0, 0], rtol=1e-6)
+    # Adam's first moment after one step is (1 - b1) * clipped gradient; the optimizer works
+    # on one flat vector of the leaves in tree order.
+    np.testing.assert_allclose(adam_state.mu, [0, 0, 0, 1.0, 0, 0, 0], rtol=1e-6)
+
+
+def test_flat_optimizer_updates_like_the_per_leaf_one():
+    tx, _ = training.make_optimizer(1e-2, 1e-3, 1, 10, clip_norm=1.0)
+    reference = optax.chain(
+        optax.clip_by_global_norm(1.0),
+        optax.inject_hyperparams(optax.adamw)(
+            learning_rate=optax.join_schedules(
+                [optax.linear_schedule(0.0, 1e-2, 1), optax.linear_schedule(1e-2, 0.0, 9)], [1]
+            ),
+            weight_decay=1e-3,
+        ),
+    )
+    rng = np.random.default_rng(0)
+    params = {"b": jnp.asarray(rng.normal(size=(3,))), "k": jnp.asarray(rng.normal(size=(2, 5)))}
+    flat, per_leaf = (params, tx.init(params)), (params, reference.init(params))
+    for _ in range(4):
+        grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape) * 3), params)
+        out = []
+        for (p, s), t in ((flat, tx), (per_leaf, reference)):
+            updates, s = t.update(grads, s, p)
+            out.append((optax.apply_updates(p, updates), s))
+        flat, per_leaf = out
+        for a, b in zip(jax.tree.leaves(flat[0]), jax.tree.leaves(per_leaf[0]), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_global_norm_is_the_norm_of_all_leaves():
+    tree = {"a": jnp.array([3.0, 0.0]), "b": {"c": jnp.array([[4.0]]), "d": jnp.zeros((2, 2))}}
+    np.testing.assert_allclose(training.global_norm(tree), 5.0, rtol=1e-6)
+    np.testing.assert_allclose(training.global_norm(tree), optax.tree.norm(tree), rtol=1e-6)
 
 
 def test_set_schedule_count_moves_only_the_learning_rate_schedule():

@@ -25,7 +25,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax.model.layers import MLP, Dense
+from hdgt_jax.model.layers import MLP, Dense, LayerNorm
 from hdgt_jax.types import LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
@@ -46,11 +46,11 @@ class ResidualBlock1D(nn.Module):
         """x: [N, T, C] -> [N, ceil(T / stride), features]."""
         conv = functools.partial(nn.Conv, self.features, padding="SAME")
         y = conv((3,), strides=(self.stride,), name="conv_0")(x)
-        y = nn.relu(nn.LayerNorm(name="norm_0")(y))
-        y = nn.LayerNorm(name="norm_1")(conv((3,), name="conv_1")(y))
+        y = nn.relu(LayerNorm(name="norm_0")(y))
+        y = LayerNorm(name="norm_1")(conv((3,), name="conv_1")(y))
         if self.stride != 1 or x.shape[-1] != self.features:
             x = conv((1,), strides=(self.stride,), use_bias=False, name="shortcut")(x)
-            x = nn.LayerNorm(name="shortcut_norm")(x)
+            x = LayerNorm(name="shortcut_norm")(x)
         return nn.relu(x + y)
 
 
@@ -115,11 +115,11 @@ class PointNet(nn.Module):
     @nn.compact
     def __call__(self, feats: chex.Array) -> chex.Array:
         """feats: [N, P, C] -> [N, hidden]."""
-        h = nn.relu(nn.LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
+        h = nn.relu(LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
         pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
         h = jnp.concatenate([h, pooled], axis=-1)
         dense_1 = Dense(self.hidden, matmul_dtype=self.matmul_dtype, name="dense_1")
-        h = nn.relu(nn.LayerNorm(name="norm_1")(dense_1(h)))
+        h = nn.relu(LayerNorm(name="norm_1")(dense_1(h)))
         return jnp.max(h, axis=1)
 
 

@@ -67,7 +67,7 @@ from hdgt_jax.model.hdgt_layer import (
     unreachable_relations,
 )
 from hdgt_jax.model.heads import TypedHeads
-from hdgt_jax.model.layers import MATMUL_DTYPES
+from hdgt_jax.model.layers import MATMUL_DTYPES, LayerNorm
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import AGENT_FEATURES, AgentType, EdgeType, SceneGraph
 
@@ -384,7 +384,7 @@ class HDGT(nn.Module):
             for i in range(stop - start if keep else 0):
                 self.sow("intermediates", "edges", jax.tree.map(lambda x, i=i: x[i], per_layer))
 
-        agent = nn.LayerNorm(name="out_norm")(nodes["agent"])
+        agent = LayerNorm(name="out_norm")(nodes["agent"])
         traj, logits = TypedHeads(
             self.hidden, self.num_modes, self.num_future, head_types, name="heads"
         )(agent, graph.agent_type)

@@ -55,7 +55,7 @@ import flax.linen as nn
 import flax.struct
 import jax.numpy as jnp
 
-from hdgt_jax.model.layers import MLP, Dense
+from hdgt_jax.model.layers import MLP, Dense, LayerNorm
 from hdgt_jax.ops.segment import (
     masked_segment_softmax,
     masked_segment_sum,
@@ -273,7 +273,7 @@ class RelationBlock(nn.Module):
         h, w = self.hidden, self.mlp_ratio * self.hidden
         attention = self.aggregator == "attention"
         dense = functools.partial(Dense, matmul_dtype=self.matmul_dtype)
-        self.edge_norm = nn.LayerNorm()
+        self.edge_norm = LayerNorm()
         # Everything that reads the edge feature in one matmul: key and value (attention) or
         # the message MLP's first layer (gcn), then the edge MLP's first layer.
         self.edge_in = dense((2 * h if attention else w) + (w if self.update_edges else 0))
@@ -354,7 +354,7 @@ class NodeUpdate(nn.Module):
         combine = MLP((self.hidden, self.hidden), self.matmul_dtype, name="combine")
         v = v + combine(jnp.concatenate(aggs, axis=-1))
         ffn = MLP((self.mlp_ratio * self.hidden, self.hidden), self.matmul_dtype, name="ffn")
-        return v + ffn(nn.LayerNorm(name="ffn_norm")(v))
+        return v + ffn(LayerNorm(name="ffn_norm")(v))
 
 
 class GCNNodeUpdate(nn.Module):
@@ -367,7 +367,7 @@ class GCNNodeUpdate(nn.Module):
     @nn.compact
     def __call__(self, v: chex.Array, v_norm: chex.Array, aggs: Sequence[chex.Array]) -> chex.Array:
         """v, v_norm: [N, H]; aggs: per relation [N, H] (summed messages) -> [N, H]."""
-        total = nn.LayerNorm(name="agg_norm")(sum(aggs))
+        total = LayerNorm(name="agg_norm")(sum(aggs))
         mlp = MLP((self.mlp_ratio * self.hidden, self.hidden), self.matmul_dtype, name="update")
         return v + mlp(jnp.concatenate([total, v_norm], axis=-1))
 
@@ -424,7 +424,7 @@ class HDGTLayer(nn.Module):
         if self.edge_source == "previous":
             read |= _sources(updated)
         read_types = [t for t in NODE_TYPES if t in read]
-        norms = {g: nn.LayerNorm(name=f"norm_{g}") for g in dict.fromkeys(map(group, read_types))}
+        norms = {g: LayerNorm(name=f"norm_{g}") for g in dict.fromkeys(map(group, read_types))}
         normed = {t: norms[group(t)](nodes[t]) for t in read_types}
 
         updating_groups = {r.group for r in updated}
@@ -467,7 +467,7 @@ class HDGTLayer(nn.Module):
         else:
             src_types = [t for t in NODE_TYPES if t in _sources(updated)]
             src_norms = {
-                g: nn.LayerNorm(name=f"norm_updated_{g}")
+                g: LayerNorm(name=f"norm_updated_{g}")
                 for g in dict.fromkeys(map(group, src_types))
             }
             src_feats = {t: src_norms[group(t)](new_nodes[t]) for t in src_types}

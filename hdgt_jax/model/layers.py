@@ -5,6 +5,7 @@ Shape letters: N rows (nodes or slots), G parameter sets.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import chex
@@ -79,6 +80,61 @@ class Dense(nn.Dense):
                 f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
             )
         return out.reshape(*lead, self.features)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def layer_norm(x: chex.Array, scale: chex.Array, bias: chex.Array, epsilon: float) -> chex.Array:
+    """LayerNorm over the last axis, ``(x - mean) / sqrt(var + epsilon) * scale + bias``,
+    whose backward pass keeps only the input and the per-row mean and reciprocal standard
+    deviation, recomputing the normalised input from them. (Differentiated as written, the
+    centred input, its square and the normalised input are kept: three [rows, H] arrays,
+    most of a train step's saved activations on edge features, ``benchmarks/NOTES.md``.)"""
+    return _layer_norm_forward(x, scale, bias, epsilon)[0]
+
+
+def _layer_norm_stats(x, epsilon):
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    centred = x - mean
+    var = jnp.mean(centred * centred, axis=-1, keepdims=True)
+    return mean, jax.lax.rsqrt(var + epsilon)
+
+
+def _layer_norm_forward(x, scale, bias, epsilon):
+    mean, rstd = _layer_norm_stats(x, epsilon)
+    return (x - mean) * rstd * scale + bias, (x, mean, rstd, scale)
+
+
+def _layer_norm_backward(epsilon, residuals, grad):
+    del epsilon
+    x, mean, rstd, scale = residuals
+    x_hat = (x - mean) * rstd
+    rows = tuple(range(x.ndim - 1))
+    d_scale = jnp.sum(grad * x_hat, axis=rows)
+    d_bias = jnp.sum(grad, axis=rows)
+    g = grad * scale
+    d_x = rstd * (
+        g
+        - jnp.mean(g, axis=-1, keepdims=True)
+        - x_hat * jnp.mean(g * x_hat, axis=-1, keepdims=True)
+    )
+    return d_x, d_scale, d_bias
+
+
+layer_norm.defvjp(_layer_norm_forward, _layer_norm_backward)
+
+
+class LayerNorm(nn.Module):
+    """``nn.LayerNorm`` over the last axis (same parameters, ``scale`` and ``bias``, and
+    epsilon) with ``layer_norm``'s lean backward pass. Float32 throughout."""
+
+    epsilon: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x: chex.Array) -> chex.Array:
+        h = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (h,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (h,), jnp.float32)
+        return layer_norm(x.astype(jnp.float32), scale, bias, self.epsilon)
 
 
 class MLP(nn.Module):
