@@ -467,8 +467,7 @@ class HDGTLayer(nn.Module):
         else:
             src_types = [t for t in NODE_TYPES if t in _sources(updated)]
             src_norms = {
-                g: LayerNorm(name=f"norm_updated_{g}")
-                for g in dict.fromkeys(map(group, src_types))
+                g: LayerNorm(name=f"norm_updated_{g}") for g in dict.fromkeys(map(group, src_types))
             }
             src_feats = {t: src_norms[group(t)](new_nodes[t]) for t in src_types}
         projected: dict[tuple[str, str], chex.Array] = {}
