@@ -19,7 +19,9 @@ Workloads:
 
 Reports: parameters; compile time of the train step and of predict (separately); median /
 min / max seconds per batch and per scene over ``--repeats`` timed runs after a warm-up, and
-scenes/s; peak RSS; XLA's FLOP estimate of a train step (``cost_analysis``, of the unrolled
+scenes/s; peak RSS (and apart: the resident set after the train step's compilation, its
+freed memory handed back as the training loop does, and the peak up to the end of the timed
+train steps); XLA's FLOP estimate of a train step (``cost_analysis``, of the unrolled
 layers: ``train_step_flops``), the achieved GFLOP/s and its ratio to the matmul peaks
 measured in the same process (float32, and bfloat16 operands with float32 accumulation;
 ``fraction_of_peak`` is against the peak of the model's ``matmul_dtype``); padding efficiency
