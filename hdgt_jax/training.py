@@ -66,9 +66,9 @@ def make_optimizer(
     else:
         schedule = decay
     # On one flat vector of all parameters (``optax.flatten``): per leaf, the clipping and
-    # AdamW of a few hundred parameter arrays were half of the train step's program (its
-    # compile time and compile memory; ``benchmarks/NOTES.md``). Same arithmetic; the
-    # moments are flat vectors in the state.
+    # AdamW of a few hundred parameter arrays were half of the train step's HLO
+    # (``benchmarks/NOTES.md``, attempt 9). Same arithmetic; the moments are flat vectors
+    # in the state.
     tx = optax.flatten(
         optax.chain(
             optax.clip_by_global_norm(clip_norm),
@@ -107,7 +107,7 @@ def create_train_state(
         # without backend optimisation (about 2.5x faster to compile; same distribution,
         # values may differ from an optimised build in the last bits), and with XLA's
         # classic loop emitters, whose compilation needs a fraction of the memory of the
-        # fusion emitters' (the initialiser's compile peak: about 400 MB less).
+        # fusion emitters' (the initialiser's compile peak: about 190 MB less).
         cpu = jax.default_backend() == "cpu"
         options = (
             {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
