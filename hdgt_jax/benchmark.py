@@ -390,7 +390,7 @@ def run(
     compiled_step = step.lower(state, batch, rng).compile()
     compile_train = time.perf_counter() - start
     host_memory.release_freed_memory()  # as the training loop does (host_memory)
-    rss = {"after_train_compile_mb": host_memory.current_rss_mb()}
+    rss_after_compile = host_memory.current_rss_mb()
     flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
 
     def train_once():
@@ -400,13 +400,12 @@ def run(
 
     train_once()  # warm-up
     train_times = _timed(train_once, repeats)
-    peak_before_predict = host_memory.peak_rss_mb()
+    peak_train = host_memory.peak_rss_mb()
 
     predict = inference.make_predict_fn(model)
     start = time.perf_counter()
     compiled_predict = predict.lower(state.params, batch).compile()
     compile_predict = time.perf_counter() - start
-    rss["after_train_steps_mb"] = peak_before_predict
     host_memory.release_freed_memory()
     jax.block_until_ready(compiled_predict(state.params, batch))
     infer_times = _timed(lambda: compiled_predict(state.params, batch), repeats)
@@ -434,8 +433,8 @@ def run(
         "peak_rss_mb": host_memory.peak_rss_mb(),
         # The process's resident memory after the train step's compilation (freed compiler
         # memory returned) and its peak up to the end of the timed train steps.
-        "rss_after_train_compile_mb": rss["after_train_compile_mb"],
-        "peak_rss_train_mb": rss["after_train_steps_mb"],
+        "rss_after_train_compile_mb": rss_after_compile,
+        "peak_rss_train_mb": peak_train,
         "gflops_per_step": flops / 1e9,
         "achieved_gflops": achieved,
         "matmul_dtype": dtype,
