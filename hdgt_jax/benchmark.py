@@ -386,6 +386,7 @@ def run(
     rng = jax.random.key(1)
 
     step = training.make_train_step()
+    host_memory.before_large_compile()  # as the training loop does (experiment._compile)
     start = time.perf_counter()
     compiled_step = step.lower(state, batch, rng).compile()
     compile_train = time.perf_counter() - start

@@ -489,6 +489,7 @@ def _compile(step_fn: Any, *args: Any) -> Any:
     lower = getattr(step_fn, "lower", None)
     if lower is None:
         return step_fn
+    host_memory.before_large_compile()
     compiled = lower(*args).compile()
     host_memory.release_freed_memory()
     return compiled

@@ -42,6 +42,18 @@ def release_freed_memory() -> bool:
     return True
 
 
+def before_large_compile() -> None:
+    """Drops JAX's caches of compiled programs (programs still referenced stay loaded) and
+    returns the freed memory: what a process holds when a large compilation starts is the
+    floor its compile peak stands on. Before the train step's compilation this is the
+    initialiser's and eager operations' code, about 100 MB (``benchmarks/NOTES.md``,
+    attempt 12); a program dropped from a cache is compiled again if it is called again."""
+    import jax  # noqa: PLC0415 (the module's other functions work without JAX)
+
+    jax.clear_caches()
+    release_freed_memory()
+
+
 def current_rss_mb() -> float:
     """Resident memory now (Linux: ``/proc/self/statm``; elsewhere the peak)."""
     try:

@@ -10,7 +10,9 @@ reproducible from one key and resumable from a checkpointed state.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
+from typing import Any
 
 import chex
 import flax.linen as nn
@@ -18,13 +20,111 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax.training import train_state
+from flax import struct
 
 from hdgt_jax import host_memory, losses, metrics
 from hdgt_jax.model import batching
 from hdgt_jax.types import Batch, EdgeType, SceneGraph
 
-TrainState = train_state.TrainState
+
+@struct.dataclass(frozen=True)
+class ParamLayout:
+    """Where each array of a parameter tree lies in one flat float32 vector: the tree's
+    structure, and each leaf's shape, in leaf order. Hashable (a static field of the train
+    state)."""
+
+    treedef: Any
+    shapes: tuple[tuple[int, ...], ...]
+
+    @classmethod
+    def of(cls, params) -> ParamLayout:
+        leaves, treedef = jax.tree.flatten(params)
+        dtypes = {jnp.result_type(x) for x in leaves}
+        if dtypes != {jnp.dtype(jnp.float32)}:
+            raise ValueError(
+                f"ParamLayout: parameters must all be float32, got {sorted(map(str, dtypes))}"
+            )
+        return cls(treedef=treedef, shapes=tuple(tuple(np.shape(x)) for x in leaves))
+
+    @property
+    def size(self) -> int:
+        return sum(math.prod(s) for s in self.shapes)
+
+    def flatten(self, params) -> chex.Array:
+        leaves = self.treedef.flatten_up_to(params)
+        return jnp.concatenate([jnp.ravel(x) for x in leaves]) if leaves else jnp.zeros(0)
+
+    def unflatten(self, flat: chex.Array):
+        """The parameter tree from ``flat`` (one split: its transpose, the gradient, is one
+        concatenation)."""
+        if flat.shape != (self.size,):
+            raise ValueError(
+                f"ParamLayout: expected a vector of {self.size} parameters, got shape {flat.shape}"
+            )
+        offsets = np.cumsum([math.prod(s) for s in self.shapes])[:-1].tolist()
+        parts = jnp.split(flat, offsets) if self.shapes else []
+        return self.treedef.unflatten(
+            [p.reshape(s) for p, s in zip(parts, self.shapes, strict=True)]
+        )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _unflatten(layout: ParamLayout, flat: chex.Array):
+    return layout.unflatten(flat)
+
+
+class TrainState(struct.PyTreeNode):
+    """Step, parameters and optimizer state of a run, with the parameters stored as one flat
+    vector (``flat_params``, laid out by ``layout``).
+
+    Stored flat, the train step updates all parameters in one kernel; as a tree, each of a
+    few hundred arrays was its own kernel, and the compiler's working memory grows with the
+    number of kernels (``benchmarks/NOTES.md``, attempt 12). ``params`` is the tree, as
+    ``model.apply`` takes it; ``create`` and ``apply_gradients`` take trees, as flax's
+    ``TrainState`` does.
+    """
+
+    step: chex.Array | int
+    flat_params: chex.Array
+    opt_state: optax.OptState
+    layout: ParamLayout = struct.field(pytree_node=False)
+    apply_fn: Callable = struct.field(pytree_node=False)
+    tx: optax.GradientTransformation = struct.field(pytree_node=False)
+
+    @property
+    def params(self):
+        """The parameter tree (a view computed from ``flat_params``)."""
+        if isinstance(self.flat_params, jax.core.Tracer):
+            return self.layout.unflatten(self.flat_params)
+        if isinstance(self.flat_params, jax.ShapeDtypeStruct):
+            return jax.eval_shape(self.layout.unflatten, self.flat_params)
+        return _unflatten(self.layout, self.flat_params)
+
+    @classmethod
+    def create(cls, *, apply_fn: Callable, params, tx: optax.GradientTransformation) -> TrainState:
+        layout = ParamLayout.of(params)
+        flat = layout.flatten(params)
+        return cls(
+            step=0,
+            flat_params=flat,
+            opt_state=tx.init(flat),
+            layout=layout,
+            apply_fn=apply_fn,
+            tx=tx,
+        )
+
+    def apply_gradients(self, *, grads) -> TrainState:
+        """One optimizer update from a gradient tree shaped like ``params``."""
+        return self.apply_flat_gradients(self.layout.flatten(grads))
+
+    def apply_flat_gradients(self, flat_grads: chex.Array) -> TrainState:
+        """One optimizer update from the gradient of ``flat_params``."""
+        updates, opt_state = self.tx.update(flat_grads, self.opt_state, self.flat_params)
+        return self.replace(
+            step=self.step + 1,
+            flat_params=optax.apply_updates(self.flat_params, updates),
+            opt_state=opt_state,
+        )
 
 
 def make_optimizer(
@@ -68,7 +168,8 @@ def make_optimizer(
     # On one flat vector of all parameters (``optax.flatten``): per leaf, the clipping and
     # AdamW of a few hundred parameter arrays were half of the train step's HLO
     # (``benchmarks/NOTES.md``, attempt 9). Same arithmetic; the moments are flat vectors
-    # in the state.
+    # in the state. (``TrainState`` already hands it one vector; for a tree, as in tests
+    # and other callers, the flattening is this wrapper's.)
     tx = optax.flatten(
         optax.chain(
             optax.clip_by_global_norm(clip_norm),
@@ -248,7 +349,8 @@ def make_train_step(
         keys = jax.random.split(key, batch.agent_mask.shape[0])
         batch = jax.vmap(functools.partial(drop_agents, rate=agent_drop_rate))(batch, keys)
 
-        def loss_fn(params):
+        def loss_fn(flat_params):
+            params = state.layout.unflatten(flat_params)
             traj, logits = _forward(state.apply_fn, params, batch)
             out = losses.winner_take_all_loss(
                 traj,
@@ -261,8 +363,8 @@ def make_train_step(
             return out["loss"], (out, traj, logits)
 
         grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-        (_, (out, traj, logits)), grads = grad_fn(state.params)
-        state = state.apply_gradients(grads=grads)
+        (_, (out, traj, logits)), grads = grad_fn(state.flat_params)
+        state = state.apply_flat_gradients(grads)
         step_metrics = {
             **out,
             "grad_norm": global_norm(grads),

@@ -19,7 +19,6 @@ import json, sys
 
 import jax
 import numpy as np
-from flax.training import train_state
 
 from configs import tiny
 from hdgt_jax import experiment, run_config, training
@@ -39,7 +38,7 @@ train_step = training.make_train_step()
 out = {}
 for n in (1, 2):
     mesh = pipeline.make_mesh(jax.devices()[:n])
-    state = train_state.TrainState.create(apply_fn=model.apply, params=params, tx=tx)
+    state = training.TrainState.create(apply_fn=model.apply, params=params, tx=tx)
     state = pipeline.replicate(state, mesh)
     sharded = pipeline.shard_batch(batch, mesh)
     rows = sorted(s.data.shape[0] for s in sharded.agent_hist.addressable_shards)

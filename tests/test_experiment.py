@@ -77,7 +77,7 @@ def test_training_writes_config_metrics_tensorboard_plots_and_checkpoints(traine
     # The best checkpoint is the evaluation with the lowest minFDE, checkpoint step or not.
     best = min(rows[1:], key=lambda r: r["val/overall/minFDE"])["step"]
     assert _steps(workdir, "best") == [best]
-    for leaf in jax.tree.leaves(_state(workdir, STEPS)["params"]):
+    for leaf in jax.tree.leaves(_state(workdir, STEPS)["flat_params"]):
         assert np.isfinite(leaf).all()
 
 

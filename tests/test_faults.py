@@ -82,7 +82,7 @@ def _steps(workdir: Path) -> list[int]:
 
 def _params(workdir: Path, step: int):
     with ocp.StandardCheckpointer() as ckptr:
-        return ckptr.restore(_periodic(workdir) / str(step) / "state")["params"]
+        return ckptr.restore(_periodic(workdir) / str(step) / "state")["flat_params"]
 
 
 @pytest.fixture(scope="module")

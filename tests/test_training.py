@@ -144,6 +144,54 @@ def test_flat_optimizer_updates_like_the_per_leaf_one():
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_param_layout_round_trips_a_tree_and_names_bad_input():
+    rng = np.random.default_rng(1)
+    params = {
+        "z": {"kernel": jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)},
+        "a": jnp.asarray(rng.normal(size=(4,)), jnp.float32),
+        "s": jnp.asarray(rng.normal(size=()), jnp.float32),
+    }
+    layout = training.ParamLayout.of(params)
+    flat = layout.flatten(params)
+    assert flat.shape == (11,) and layout.size == 11
+    # Leaves in tree order ("a", "s", "z"), each raveled.
+    np.testing.assert_array_equal(flat[:4], params["a"])
+    np.testing.assert_array_equal(flat[5:], np.ravel(params["z"]["kernel"]))
+    back = layout.unflatten(flat)
+    assert jax.tree.structure(back) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params), strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    assert hash(layout) == hash(
+        training.ParamLayout.of(back)
+    ) and layout == training.ParamLayout.of(back)
+    with pytest.raises(ValueError, match="expected a vector of 11 parameters, got shape"):
+        layout.unflatten(jnp.zeros(10))
+    with pytest.raises(ValueError, match="float32"):
+        training.ParamLayout.of({"w": jnp.zeros(2, jnp.bfloat16)})
+
+
+def test_flat_train_state_updates_like_flax_train_state():
+    from flax.training import train_state
+
+    tx, _ = training.make_optimizer(1e-2, 1e-3, 1, 10, clip_norm=1.0)
+    rng = np.random.default_rng(2)
+    params = {"b": jnp.asarray(rng.normal(size=(3,))), "k": jnp.asarray(rng.normal(size=(2, 5)))}
+    ours = training.TrainState.create(apply_fn=None, params=params, tx=tx)
+    theirs = train_state.TrainState.create(apply_fn=None, params=params, tx=tx)
+    assert ours.flat_params.shape == (13,)
+    for _ in range(3):
+        grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape)), params)
+        ours, theirs = ours.apply_gradients(grads=grads), theirs.apply_gradients(grads=grads)
+        for a, b in zip(jax.tree.leaves(ours.params), jax.tree.leaves(theirs.params), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    assert int(ours.step) == int(theirs.step) == 3
+    # Shapes only (as when a checkpoint is restored into it): the view is abstract too.
+    shapes = jax.eval_shape(lambda: training.TrainState.create(apply_fn=None, params=params, tx=tx))
+    view = shapes.params
+    assert isinstance(view["k"], jax.ShapeDtypeStruct) and view["k"].shape == (2, 5)
+
+
 def test_global_norm_is_the_norm_of_all_leaves():
     tree = {"a": jnp.array([3.0, 0.0]), "b": {"c": jnp.array([[4.0]]), "d": jnp.zeros((2, 2))}}
     np.testing.assert_allclose(training.global_norm(tree), 5.0, rtol=1e-6)
@@ -222,7 +270,7 @@ def test_train_step_metrics_compile_once_and_donate():
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles.count("/jax/core/compile/backend_compile_duration") == 1
-    assert all(x.is_deleted() for x in jax.tree.leaves(old.params))
+    assert old.flat_params.is_deleted()
     assert int(state.step) == 2
 
     expected = {"loss", "reg_loss", "cls_loss", "num_targets", "grad_norm", "learning_rate"}
