@@ -61,11 +61,24 @@ class ParamLayout:
             raise ValueError(
                 f"ParamLayout: expected a vector of {self.size} parameters, got shape {flat.shape}"
             )
-        offsets = np.cumsum([math.prod(s) for s in self.shapes])[:-1].tolist()
-        parts = jnp.split(flat, offsets) if self.shapes else []
+        parts = jnp.split(flat, self._offsets()) if self.shapes else []
         return self.treedef.unflatten(
             [p.reshape(s) for p, s in zip(parts, self.shapes, strict=True)]
         )
+
+    def unflatten_host(self, flat: np.ndarray):
+        """``unflatten`` with numpy (the leaves are views of ``flat``)."""
+        if flat.shape != (self.size,):
+            raise ValueError(
+                f"ParamLayout: expected a vector of {self.size} parameters, got shape {flat.shape}"
+            )
+        parts = np.split(flat, self._offsets()) if self.shapes else []
+        return self.treedef.unflatten(
+            [p.reshape(s) for p, s in zip(parts, self.shapes, strict=True)]
+        )
+
+    def _offsets(self) -> list[int]:
+        return np.cumsum([math.prod(s) for s in self.shapes])[:-1].tolist()
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -96,9 +109,18 @@ class TrainState(struct.PyTreeNode):
         """The parameter tree (a view computed from ``flat_params``)."""
         if isinstance(self.flat_params, jax.core.Tracer):
             return self.layout.unflatten(self.flat_params)
-        if isinstance(self.flat_params, jax.ShapeDtypeStruct):
-            return jax.eval_shape(self.layout.unflatten, self.flat_params)
-        return _unflatten(self.layout, self.flat_params)
+        flat = self.flat_params
+        if isinstance(flat, jax.ShapeDtypeStruct):
+            return jax.eval_shape(self.layout.unflatten, flat)
+        if (
+            isinstance(flat, jax.Array)
+            and flat.is_fully_addressable
+            and flat.sharding.is_fully_replicated
+        ):
+            # Split on the host and put back where the vector is: a jitted split of a few
+            # hundred outputs takes seconds to compile, this takes milliseconds.
+            return jax.device_put(self.layout.unflatten_host(np.asarray(flat)), flat.sharding)
+        return _unflatten(self.layout, flat)
 
     @classmethod
     def create(cls, *, apply_fn: Callable, params, tx: optax.GradientTransformation) -> TrainState:

@@ -158,10 +158,12 @@ def test_param_layout_round_trips_a_tree_and_names_bad_input():
     np.testing.assert_array_equal(flat[:4], params["a"])
     np.testing.assert_array_equal(flat[5:], np.ravel(params["z"]["kernel"]))
     back = layout.unflatten(flat)
-    assert jax.tree.structure(back) == jax.tree.structure(params)
-    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(params), strict=True):
-        assert a.shape == b.shape
-        np.testing.assert_array_equal(a, b)
+    # The same tree from numpy and from the jitted split (for sharded vectors).
+    for tree in (back, layout.unflatten_host(np.asarray(flat)), training._unflatten(layout, flat)):
+        assert jax.tree.structure(tree) == jax.tree.structure(params)
+        for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(params), strict=True):
+            assert a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
     assert hash(layout) == hash(
         training.ParamLayout.of(back)
     ) and layout == training.ParamLayout.of(back)
