@@ -126,7 +126,7 @@ class TrainState(struct.PyTreeNode):
     def create(cls, *, apply_fn: Callable, params, tx: optax.GradientTransformation) -> TrainState:
         layout = ParamLayout.of(params)
         flat = layout.flatten(params)
-        return cls(
+        state = cls(
             step=0,
             flat_params=flat,
             opt_state=tx.init(flat),
@@ -134,6 +134,12 @@ class TrainState(struct.PyTreeNode):
             apply_fn=apply_fn,
             tx=tx,
         )
+        if isinstance(flat, jax.core.Tracer):
+            return state
+        # Every leaf where the parameters are, as the train step's outputs will be: a state
+        # that mixes placed arrays with unplaced scalars (the step count, the optimizer's
+        # counters) would compile the jitted step a second time on its second call.
+        return jax.device_put(state, flat.sharding)
 
     def apply_gradients(self, *, grads) -> TrainState:
         """One optimizer update from a gradient tree shaped like ``params``."""
