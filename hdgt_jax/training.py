@@ -57,28 +57,22 @@ class ParamLayout:
     def unflatten(self, flat: chex.Array):
         """The parameter tree from ``flat`` (one split: its transpose, the gradient, is one
         concatenation)."""
-        if flat.shape != (self.size,):
-            raise ValueError(
-                f"ParamLayout: expected a vector of {self.size} parameters, got shape {flat.shape}"
-            )
-        parts = jnp.split(flat, self._offsets()) if self.shapes else []
-        return self.treedef.unflatten(
-            [p.reshape(s) for p, s in zip(parts, self.shapes, strict=True)]
-        )
+        return self._split(flat, jnp.split)
 
     def unflatten_host(self, flat: np.ndarray):
         """``unflatten`` with numpy (the leaves are views of ``flat``)."""
+        return self._split(flat, np.split)
+
+    def _split(self, flat, split: Callable):
         if flat.shape != (self.size,):
             raise ValueError(
                 f"ParamLayout: expected a vector of {self.size} parameters, got shape {flat.shape}"
             )
-        parts = np.split(flat, self._offsets()) if self.shapes else []
+        offsets = np.cumsum([math.prod(s) for s in self.shapes])[:-1].tolist()
+        parts = split(flat, offsets) if self.shapes else []
         return self.treedef.unflatten(
             [p.reshape(s) for p, s in zip(parts, self.shapes, strict=True)]
         )
-
-    def _offsets(self) -> list[int]:
-        return np.cumsum([math.prod(s) for s in self.shapes])[:-1].tolist()
 
 
 @functools.partial(jax.jit, static_argnums=0)
