@@ -101,9 +101,9 @@ class TrainState(struct.PyTreeNode):
     @property
     def params(self):
         """The parameter tree (a view computed from ``flat_params``)."""
-        if isinstance(self.flat_params, jax.core.Tracer):
-            return self.layout.unflatten(self.flat_params)
         flat = self.flat_params
+        if isinstance(flat, jax.core.Tracer):
+            return self.layout.unflatten(flat)
         if isinstance(flat, jax.ShapeDtypeStruct):
             return jax.eval_shape(self.layout.unflatten, flat)
         if (

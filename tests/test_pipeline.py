@@ -252,11 +252,15 @@ def test_prefetcher_close_stops_an_endless_producer():
             yield i
             i += 1
 
-    before = threading.active_count()
+    before = set(threading.enumerate())
     items = pipeline.Prefetcher(endless(), size=2)
     assert next(items) == 0
+    started = set(threading.enumerate()) - before
+    assert started  # the producer thread
     items.close()
-    assert threading.active_count() == before
+    # No thread it started is left (threads of earlier tests may end meanwhile: compare
+    # the threads, not their count).
+    assert not [t for t in started if t.is_alive()]
 
 
 def test_file_datasets_need_an_existing_non_empty_data_dir(tmp_path):
