@@ -382,7 +382,7 @@ def run(
     batch = jax.device_put(collate(graphs))
     tx, _ = training.make_optimizer(5e-4, 1e-4, 10, 1000)
     state = training.create_train_state(jax.random.key(0), model, collate(graphs), tx)
-    params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+    params = int(state.flat_params.size)
     rng = jax.random.key(1)
 
     step = training.make_train_step()
@@ -405,11 +405,12 @@ def run(
 
     predict = inference.make_predict_fn(model)
     start = time.perf_counter()
-    compiled_predict = predict.lower(state.params, batch).compile()
+    tree = state.params  # once: the tree view is a copy (training.TrainState)
+    compiled_predict = predict.lower(tree, batch).compile()
     compile_predict = time.perf_counter() - start
     host_memory.release_freed_memory()
-    jax.block_until_ready(compiled_predict(state.params, batch))
-    infer_times = _timed(lambda: compiled_predict(state.params, batch), repeats)
+    jax.block_until_ready(compiled_predict(tree, batch))
+    infer_times = _timed(lambda: compiled_predict(tree, batch), repeats)
 
     peak = matmul_peak_gflops()
     peak_bf16 = matmul_peak_gflops(dtype="bfloat16")

@@ -345,9 +345,10 @@ class _Loop:
 
     def _evaluate(self, state: Any, step: int) -> dict[str, Any]:
         train = self.config.train
+        params = state.params  # the tree view of the flat vector (a copy): take it once
         result = evaluation.evaluate_metrics(
             self.eval_step,
-            state.params,
+            params,
             self.val_split,
             train.eval_batch_size,
             self.mesh,
@@ -355,7 +356,7 @@ class _Loop:
             progress=self.chief,
         )
         if train.num_eval_plot_scenes > 0:
-            self._plot_predictions(state.params, step)
+            self._plot_predictions(params, step)
         return result
 
     def _plot_predictions(self, params: Any, step: int) -> None:
