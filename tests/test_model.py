@@ -25,7 +25,7 @@ from hdgt_jax.model import batching
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder
 from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
-from hdgt_jax.model.layers import Dense, LayerNorm, bf16_matmul
+from hdgt_jax.model.layers import Dense, LayerNorm, SplitDense, bf16_matmul
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -510,6 +510,42 @@ def test_dense_equals_flax_dense_with_the_same_parameters(width):
     np.testing.assert_allclose(
         ours.apply(params, x), flax_dense.apply(params, x), rtol=1e-6, atol=1e-6
     )
+
+
+@pytest.mark.parametrize("matmul_dtype", ["float32", "bfloat16"])
+def test_split_dense_equals_one_dense_sliced_in_value_and_gradient(matmul_dtype):
+    """layers.SplitDense (one matmul per column block) is Dense(sum(widths)) with its output
+    sliced into the blocks: same parameter tree and initialisation, same outputs, and the same
+    gradients for the input, kernel and bias."""
+    widths = (4, 4, 8)
+    x = jax.random.normal(jax.random.key(0), (5, 7, 6))
+    ours = SplitDense(widths, matmul_dtype=matmul_dtype)
+    wide = Dense(sum(widths), matmul_dtype=matmul_dtype)
+    params = ours.init(jax.random.key(1), x)
+    chex.assert_trees_all_equal(params, wide.init(jax.random.key(1), x))
+    params = jax.tree.map(lambda p: p + jax.random.normal(jax.random.key(2), p.shape), params)
+    weights = [jax.random.normal(jax.random.key(3 + i), (5, 7, w)) for i, w in enumerate(widths)]
+    bounds = np.cumsum((0,) + widths)
+
+    def split_loss(p, x):
+        return sum(jnp.sum(jnp.sin(o) * w) for o, w in zip(ours.apply(p, x), weights, strict=True))
+
+    def wide_loss(p, x):
+        out = wide.apply(p, x)
+        blocks = [out[..., a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        return sum(jnp.sum(jnp.sin(o) * w) for o, w in zip(blocks, weights, strict=True))
+
+    got_blocks = ours.apply(params, x)
+    assert [o.shape for o in got_blocks] == [(5, 7, w) for w in widths]
+    np.testing.assert_allclose(
+        np.concatenate(got_blocks, axis=-1), wide.apply(params, x), rtol=1e-6, atol=1e-5
+    )
+    got = jax.jit(jax.grad(split_loss, argnums=(0, 1)))(params, x)
+    want = jax.jit(jax.grad(wide_loss, argnums=(0, 1)))(params, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        SplitDense(widths, matmul_dtype="float16").init(jax.random.key(1), x)
 
 
 @pytest.mark.parametrize("shape", [(9, 16), (5, 7, 128)])

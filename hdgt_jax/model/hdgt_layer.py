@@ -18,7 +18,7 @@ Per layer, from node features v and edge features e (pre-LayerNorm residual bloc
 the paper's Transformer equations; W = ``mlp_ratio`` * H):
 
   for every relation r into node type n, with query q = W_q LN(v) and, per slot,
-    [k | val | z] = W_e LN(e) + b   (one fused matmul: key, value, edge-MLP input),
+    [k | val | z] = W_e LN(e) + b   (one kernel, one matmul per block: key, value, edge-MLP input),
   agg_r = sum_k softmax_k(q . k / sqrt(d)) val   (per head; zero without a real slot),
   v' = v + MLP_n(concat_r agg_r),   v'' = v' + FFN_n(LN(v'))   (FFN: H -> W -> H),
   e' = e + W_2 ReLU(z + W_u LN(u)[src] + W_p DeltaPose)   (H -> W -> H; W_u LN(u) per node).
@@ -55,7 +55,7 @@ import flax.linen as nn
 import flax.struct
 import jax.numpy as jnp
 
-from hdgt_jax.model.layers import MLP, Dense, LayerNorm
+from hdgt_jax.model.layers import MLP, Dense, LayerNorm, SplitDense
 from hdgt_jax.ops.segment import (
     masked_segment_softmax,
     masked_segment_sum,
@@ -274,9 +274,13 @@ class RelationBlock(nn.Module):
         attention = self.aggregator == "attention"
         dense = functools.partial(Dense, matmul_dtype=self.matmul_dtype)
         self.edge_norm = LayerNorm()
-        # Everything that reads the edge feature in one matmul: key and value (attention) or
-        # the message MLP's first layer (gcn), then the edge MLP's first layer.
-        self.edge_in = dense((2 * h if attention else w) + (w if self.update_edges else 0))
+        # Everything that reads the edge feature in one kernel: key and value (attention) or
+        # the message MLP's first layer (gcn), then the edge MLP's first layer; each block is
+        # its own matmul (``SplitDense``: no slices of a wide output).
+        widths = (h, h) if attention else (w,)
+        self.edge_in = SplitDense(
+            widths + ((w,) if self.update_edges else ()), matmul_dtype=self.matmul_dtype
+        )
         if attention:
             self.query = dense(h, use_bias=False)
         else:
@@ -307,24 +311,22 @@ class RelationBlock(nn.Module):
         """
         h = self.hidden
         n, k = inputs.mask.shape
-        fused = self.edge_in(self.edge_norm(edge))
+        blocks = self.edge_in(self.edge_norm(edge))
+        rest = blocks[-1] if self.update_edges else None
         if self.aggregator == "attention":
             d = h // self.num_heads
             q = self.query(v_norm).reshape(n, self.num_heads, d)
-            key = fused[..., :h].reshape(n, k, self.num_heads, d)
-            val = fused[..., h : 2 * h].reshape(n, k, self.num_heads, d)
+            key = blocks[0].reshape(n, k, self.num_heads, d)
+            val = blocks[1].reshape(n, k, self.num_heads, d)
             # Elementwise product and sum over d (no batched-matmul transposes, see
             # ``masked_segment_weighted_sum``).
             scores = jnp.sum(q[:, None] * key, axis=-1) / math.sqrt(d)
             weights = masked_segment_softmax(scores, inputs.mask)
             agg = masked_segment_weighted_sum(weights, val, inputs.mask).reshape(n, h)
-            rest = fused[..., 2 * h :]
         else:
-            w = self.mlp_ratio * h
-            message = self.message_out(nn.relu(fused[..., :w]))
+            message = self.message_out(nn.relu(blocks[0]))
             agg = masked_segment_sum(message, inputs.mask)
-            rest = fused[..., w:]
-        return agg, (rest if self.update_edges else None)
+        return agg, rest
 
     def update_edge(
         self, edge: chex.Array, z: chex.Array, src_part: chex.Array, pose: chex.Array

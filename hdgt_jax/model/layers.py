@@ -82,6 +82,55 @@ class Dense(nn.Dense):
         return out.reshape(*lead, self.features)
 
 
+class SplitDense(nn.Module):
+    """A ``Dense`` layer (one kernel [C, sum(widths)], one bias) whose output column blocks
+    come back as separate arrays, each computed by its own matmul against its block of the
+    kernel. Same parameters and initialisation as ``Dense(sum(widths))``.
+
+    Slicing the one wide output instead costs a copy per block in the forward pass and, in
+    the backward pass, a pad-and-add that assembles the wide gradient in memory; on edge
+    tensors [N_dst, K, 3H] those were about a fifth of a train step (``benchmarks/NOTES.md``,
+    attempts 13 and 14). Slicing the kernel ([C, F]) is cheap.
+
+    Attributes:
+      widths: output width of every block.
+      use_bias: add the bias (float32) to every block.
+      matmul_dtype: see ``Dense``.
+    """
+
+    widths: Sequence[int]
+    use_bias: bool = True
+    matmul_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, inputs: chex.Array) -> tuple[chex.Array, ...]:
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise ValueError(
+                f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
+            )
+        lead, c = inputs.shape[:-1], inputs.shape[-1]
+        x = inputs.reshape(-1, c)
+        total = sum(self.widths)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (c, total), jnp.float32)
+        bias = (
+            self.param("bias", nn.initializers.zeros, (total,), jnp.float32)
+            if self.use_bias
+            else None
+        )
+        outs, start = [], 0
+        for width in self.widths:
+            block = kernel[:, start : start + width]
+            if self.matmul_dtype == "bfloat16":
+                out = bf16_matmul(x, block)
+            else:
+                out = jnp.dot(x.astype(jnp.float32), block)
+            if bias is not None:
+                out = out + bias[start : start + width]
+            outs.append(out.reshape(*lead, width))
+            start += width
+        return tuple(outs)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
 def layer_norm(x: chex.Array, scale: chex.Array, bias: chex.Array, epsilon: float) -> chex.Array:
     """LayerNorm over the last axis, ``(x - mean) / sqrt(var + epsilon) * scale + bias``,
