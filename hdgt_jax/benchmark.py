@@ -381,17 +381,22 @@ def run(
     graphs = w.make_graphs(batch_size)
     batch = jax.device_put(collate(graphs))
     tx, _ = training.make_optimizer(5e-4, 1e-4, 10, 1000)
-    state = training.create_train_state(jax.random.key(0), model, collate(graphs), tx)
-    params = int(state.flat_params.size)
+    one_device = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
+    abstract = training.abstract_train_state(model, collate(graphs), tx, one_device)
+    params = int(abstract.flat_params.size)
     rng = jax.random.key(1)
 
+    # As the training loop does (experiment._compile): the step is compiled before the
+    # state is initialised, with JAX's caches dropped and freed memory handed back.
     step = training.make_train_step()
-    host_memory.before_large_compile()  # as the training loop does (experiment._compile)
+    host_memory.drop_program_caches()
     start = time.perf_counter()
-    compiled_step = step.lower(state, batch, rng).compile()
+    compiled_step = step.lower(abstract, batch, rng).compile()
     compile_train = time.perf_counter() - start
-    host_memory.release_freed_memory()  # as the training loop does (host_memory)
+    host_memory.release_freed_memory()
     rss_after_compile = host_memory.current_rss_mb()
+    state = training.create_train_state(jax.random.key(0), model, collate(graphs), tx)
+    host_memory.drop_program_caches()  # the initialiser's program and its garbage
     flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
 
     def train_once():

@@ -128,8 +128,14 @@ def _train(
             f"(epoch {extra['epoch']}, batch {extra['index_in_epoch']})"
         )
     else:
-        state = training.create_train_state(init_rng, model, sample, tx)
-        state = pipeline.replicate(state, mesh)
+        # Initialised in the loop, after the train step has compiled (from these shapes):
+        # the compilation's working memory then does not stand on the initialiser's.
+        state = _FreshState(
+            abstract=training.abstract_train_state(model, sample, tx, mesh),
+            make=lambda: pipeline.replicate(
+                training.create_train_state(init_rng, model, sample, tx), mesh
+            ),
+        )
     if chief:
         run_config.write_config(workdir, config)
 
@@ -238,10 +244,16 @@ class _Loop:
             for batch_step, batch in feed:
                 if batch_step >= total:
                     break
+                if compiled is None:
+                    fresh = isinstance(state, _FreshState)
+                    compiled = _compile(
+                        train_step, state.abstract if fresh else state, batch, self.train_rng
+                    )
+                    if fresh:
+                        state = state.make()
+                        host_memory.drop_program_caches()  # the initialiser's program
                 if limit is not None:
                     state = training.set_schedule_count(state, limit.count(batch_step))
-                if compiled is None:
-                    compiled = _compile(train_step, state, batch, self.train_rng)
                 state, step_metrics = compiled(state, batch, self.train_rng)
                 step = batch_step + 1  # the state now holds `step` updates
                 unchecked.append((step, step_metrics))
@@ -313,7 +325,7 @@ class _Loop:
                     break
                 if log or evaluate or save:  # exclude evaluation and saving from scenes/s
                     tic, timed_steps = time.perf_counter(), 0
-        return state
+        return state.make() if isinstance(state, _FreshState) else state
 
     def _to_device(self, step: int, batch: Batch) -> Batch:
         if step + 1 == self.config.train.debug_nan_at_step:  # the batch of update `step + 1`
@@ -482,6 +494,14 @@ class _StopSignals:
             signal.signal(sig, handler)
 
 
+@dataclasses.dataclass(frozen=True)
+class _FreshState:
+    """A train state not made yet: its shapes and shardings (``abstract``), and ``make``."""
+
+    abstract: Any
+    make: Any
+
+
 def _compile(step_fn: Any, *args: Any) -> Any:
     """The train step compiled ahead of its first run for these arguments, with the
     compiler's freed memory handed back to the OS before that run: otherwise the step's
@@ -490,7 +510,7 @@ def _compile(step_fn: Any, *args: Any) -> Any:
     lower = getattr(step_fn, "lower", None)
     if lower is None:
         return step_fn
-    host_memory.before_large_compile()
+    host_memory.drop_program_caches()
     compiled = lower(*args).compile()
     host_memory.release_freed_memory()
     return compiled

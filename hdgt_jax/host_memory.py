@@ -42,12 +42,13 @@ def release_freed_memory() -> bool:
     return True
 
 
-def before_large_compile() -> None:
+def drop_program_caches() -> None:
     """Drops JAX's caches of compiled programs (programs still referenced stay loaded) and
-    returns the freed memory: what a process holds when a large compilation starts is the
-    floor its compile peak stands on. Before the train step's compilation this is the
-    initialiser's and eager operations' code, about 100 MB (``benchmarks/NOTES.md``,
-    attempt 12); a program dropped from a cache is compiled again if it is called again."""
+    returns the freed memory. What a process holds when a large compilation starts is the
+    floor its compile peak stands on: call this before the train step's compilation (the
+    initialiser's and eager operations' code, about 100 MB, ``benchmarks/NOTES.md``, attempt
+    12) and after the initialiser has run (its program and garbage, attempt 14). A program
+    dropped from a cache is compiled again if it is called again."""
     import jax  # noqa: PLC0415 (the module's other functions work without JAX)
 
     jax.clear_caches()
