@@ -12,6 +12,7 @@ import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 MATMUL_DTYPES = ("float32", "bfloat16")
 
@@ -43,6 +44,39 @@ def _bf16_backward(residuals, grad):
 
 
 bf16_matmul.defvjp(_bf16_forward, _bf16_backward)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def bf16_split_matmul(
+    x: chex.Array, kernel: chex.Array, widths: tuple[int, ...]
+) -> tuple[chex.Array, ...]:
+    """``bf16_matmul(x, kernel)`` split into column blocks of ``widths``, one matmul per
+    block (no slice of a wide result). The backward pass keeps one bfloat16 copy of ``x``
+    and runs one matmul for the input gradient and one for the kernel's, on the blocks'
+    cotangents concatenated in bfloat16 (a differentiated loop of ``bf16_matmul`` calls
+    would keep one copy of ``x`` per block, which a scanned layer stacks)."""
+    return _bf16_split_forward(x, kernel, widths)[0]
+
+
+def _bf16_split_forward(x, kernel, widths):
+    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    bounds = _block_bounds(widths)
+    outs = tuple(jnp.dot(xb, kb[:, a:b], preferred_element_type=jnp.float32) for a, b in bounds)
+    return outs, (xb, kb)
+
+
+def _bf16_split_backward(widths, residuals, grads):
+    del widths
+    return _bf16_backward(residuals, jnp.concatenate([g.astype(jnp.bfloat16) for g in grads], -1))
+
+
+bf16_split_matmul.defvjp(_bf16_split_forward, _bf16_split_backward)
+
+
+def _block_bounds(widths: Sequence[int]) -> list[tuple[int, int]]:
+    """[start, stop) of consecutive blocks of ``widths``."""
+    ends = [int(e) for e in np.cumsum(widths)]
+    return list(zip([0, *ends[:-1]], ends, strict=True))
 
 
 class Dense(nn.Dense):
@@ -85,7 +119,9 @@ class Dense(nn.Dense):
 class SplitDense(nn.Module):
     """A ``Dense`` layer (one kernel [C, sum(widths)], one bias) whose output column blocks
     come back as separate arrays, each computed by its own matmul against its block of the
-    kernel. Same parameters and initialisation as ``Dense(sum(widths))``.
+    kernel (with bfloat16 matmuls: ``bf16_split_matmul``, whose backward pass is one matmul
+    for the input's gradient and one for the kernel's). Same parameters and initialisation
+    as ``Dense(sum(widths))``.
 
     Slicing the one wide output instead costs a copy per block in the forward pass and, in
     the backward pass, a pad-and-add that assembles the wide gradient in memory; on edge
@@ -110,24 +146,20 @@ class SplitDense(nn.Module):
             )
         lead, c = inputs.shape[:-1], inputs.shape[-1]
         x = inputs.reshape(-1, c)
-        total = sum(self.widths)
+        total, bounds = sum(self.widths), _block_bounds(self.widths)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (c, total), jnp.float32)
         bias = (
             self.param("bias", nn.initializers.zeros, (total,), jnp.float32)
             if self.use_bias
             else None
         )
-        outs, start = [], 0
-        for width in self.widths:
-            block = kernel[:, start : start + width]
-            if self.matmul_dtype == "bfloat16":
-                out = bf16_matmul(x, block)
-            else:
-                out = jnp.dot(x.astype(jnp.float32), block)
-            if bias is not None:
-                out = out + bias[start : start + width]
-            outs.append(out.reshape(*lead, width))
-            start += width
+        if self.matmul_dtype == "bfloat16":
+            outs = bf16_split_matmul(x, kernel, tuple(self.widths))
+        else:
+            outs = tuple(jnp.dot(x.astype(jnp.float32), kernel[:, a:b]) for a, b in bounds)
+        if bias is not None:
+            outs = tuple(o + bias[a:b] for o, (a, b) in zip(outs, bounds, strict=True))
+        outs = [o.reshape(*lead, o.shape[-1]) for o in outs]
         return tuple(outs)
 
 
