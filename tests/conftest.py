@@ -4,6 +4,16 @@ training run (``train.py --config=configs/tiny.py``) per test session.
 Under ``pytest -n 2 --dist loadgroup`` every module is its own group (its module fixtures
 are built once), except the modules that run the tiny config through the command line,
 which share a group, and so one worker, the cache and the run.
+
+The suite's time is mostly XLA compiling tiny models, so the tests (and the processes they
+start) compile with XLA's classic loop emitters (``TEST_XLA_FLAGS``): 10-50 % less compile
+time for the same programs (the flag changes how kernels are generated, not the HLO), kernels
+that tiny models do not notice are slower. Set ``XLA_FLAGS`` yourself (``XLA_FLAGS=
+python -m pytest``) to run the suite with other flags, e.g. XLA's defaults; the benchmark
+(``python -m hdgt_jax.benchmark``) measures the defaults. (Not
+``--xla_backend_optimization_level=0``, which would halve the compile time again: with it,
+XLA's fused kernels returned NaN gradients that op-by-op execution of the same program does
+not, ``benchmarks/NOTES.md``.)
 """
 
 from __future__ import annotations
@@ -16,8 +26,15 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+# Before anything imports JAX (conftest.py is imported before the test modules).
+os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 # Modules that train configs/tiny.py in subprocesses: one worker for all of them.
-_GROUPS = {"test_experiment": "tiny_runs", "test_faults": "tiny_runs"}
+_GROUPS = {
+    "test_experiment": "tiny_runs",
+    "test_faults": "tiny_runs",
+    "test_streaming": "tiny_runs",
+}
 
 
 @pytest.hookimpl(tryfirst=True)

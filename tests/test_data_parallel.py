@@ -71,7 +71,7 @@ def test_two_device_step_equals_one_device_step(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("data_parallel")
     env = {
         **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2",
         "JAX_PLATFORMS": "cpu",
         "JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.getbasetemp() / "xla_cache"),
     }
