@@ -47,7 +47,7 @@ def drop_program_caches() -> None:
     returns the freed memory. What a process holds when a large compilation starts is the
     floor its compile peak stands on: call this before the train step's compilation (the
     initialiser's and eager operations' code, about 100 MB, ``benchmarks/NOTES.md``, attempt
-    12) and after the initialiser has run (its program and garbage, attempt 14). A program
+    12) and after the initialiser has run (its program and garbage, attempt 15). A program
     dropped from a cache is compiled again if it is called again."""
     import jax  # noqa: PLC0415 (the module's other functions work without JAX)
 

@@ -7,8 +7,8 @@ which share a group, and so one worker, the cache and the run.
 
 The suite's time is mostly XLA compiling tiny models, so the tests (and the processes they
 start) compile with XLA's classic loop emitters (``TEST_XLA_FLAGS``): 10-50 % less compile
-time for the same programs (the flag changes how kernels are generated, not the HLO), kernels
-that tiny models do not notice are slower. Set ``XLA_FLAGS`` yourself (``XLA_FLAGS=
+time for the same programs (the flag changes how kernels are generated, not the HLO), and
+slower kernels, which tiny models do not notice. Set ``XLA_FLAGS`` yourself (``XLA_FLAGS=
 python -m pytest``) to run the suite with other flags, e.g. XLA's defaults; the benchmark
 (``python -m hdgt_jax.benchmark``) measures the defaults. (Not
 ``--xla_backend_optimization_level=0``, which would halve the compile time again: with it,
