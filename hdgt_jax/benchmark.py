@@ -379,10 +379,11 @@ def run(
         model_cfg.matmul_dtype = matmul_dtype
     model = run_config.make_model(model_cfg, w.graph_config.num_future)
     graphs = w.make_graphs(batch_size)
-    batch = jax.device_put(collate(graphs))
+    host_batch = collate(graphs)
+    batch = jax.device_put(host_batch)
     tx, _ = training.make_optimizer(5e-4, 1e-4, 10, 1000)
     one_device = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
-    abstract = training.abstract_train_state(model, collate(graphs), tx, one_device)
+    abstract = training.abstract_train_state(model, host_batch, tx, one_device)
     params = int(abstract.flat_params.size)
     rng = jax.random.key(1)
 
@@ -395,7 +396,7 @@ def run(
     compile_train = time.perf_counter() - start
     host_memory.release_freed_memory()
     rss_after_compile = host_memory.current_rss_mb()
-    state = training.create_train_state(jax.random.key(0), model, collate(graphs), tx)
+    state = training.create_train_state(jax.random.key(0), model, host_batch, tx)
     host_memory.drop_program_caches()  # the initialiser's program and its garbage
     flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
 
@@ -451,7 +452,7 @@ def run(
         "fraction_of_peak": achieved / (peak_bf16 if dtype == "bfloat16" else peak),
         # ... and against the float32 peak whatever the model runs.
         "fraction_of_f32_peak": achieved / peak,
-        "padding_efficiency": padding_efficiency(collate(graphs)),
+        "padding_efficiency": padding_efficiency(host_batch),
         "graph_build_ms_per_scene": graph_building_ms(),
         "devices": [str(d) for d in jax.devices()],
     }
