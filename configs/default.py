@@ -33,6 +33,9 @@ def get_config() -> ml_collections.ConfigDict:
     # manifest); strict makes it an error.
     config.data.strict = False
     config.data.max_agents = 16
+    # At most this many prediction targets per scene (0: no bound; a scene with more is an
+    # error). With a bound the model computes what only the targets read at their rows only.
+    config.data.max_targets = 0
     config.data.max_lanes = 32
     config.data.max_signs = 8
     config.data.lane_points = 10

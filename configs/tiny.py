@@ -14,6 +14,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.synthetic.max_agents = 8
     config.data.synthetic.max_targets = 2
     config.data.max_agents = 6
+    config.data.max_targets = 2  # the generator's bound
     config.data.max_lanes = 8
     config.data.max_signs = 4
     config.data.lane_points = 4

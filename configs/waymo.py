@@ -19,6 +19,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_val_scenes = 0
     config.data.num_test_scenes = 0
     config.data.max_agents = 128
+    config.data.max_targets = 8  # tracks_to_predict: at most 8 per scenario
     config.data.max_lanes = 256
     config.data.max_signs = 160
     # Real scenes are dense (fixtures: ~110 lane pieces within an agent's radius at speed):

@@ -116,6 +116,7 @@ def w_graph_config() -> GraphConfig:
         num_history=W_HISTORY,
         num_future=W_FUTURE,
         max_in_edges=slots,
+        max_targets=W_TARGETS,
     )
 
 
@@ -295,14 +296,16 @@ def matmul_peak_gflops(n: int = 2048, repeats: int = 10, dtype: str = "float32")
     return 2 * n**3 / statistics.median(_timed(lambda: mm(x, x), repeats)) / 1e9
 
 
-def train_step_flops(model_cfg: ml_collections.ConfigDict, num_future: int, batch: Batch) -> float:
+def train_step_flops(
+    model_cfg: ml_collections.ConfigDict, num_future: int, batch: Batch, max_targets: int = 0
+) -> float:
     """XLA's FLOP estimate of one train step, from the lowered program of the model with
     unrolled layers: a scanned body (``HDGT.scan_layers``) is counted once by the cost
     analysis, whatever its trip count, while unrolled it is counted per layer. The lowered
     estimate is within 1 % of the compiled one (48.2 vs 48.6 GFLOP on W at 3 layers)."""
     unrolled = model_cfg.copy_and_resolve_references()
     unrolled.scan_layers = False
-    model = run_config.make_model(unrolled, num_future)
+    model = run_config.make_model(unrolled, num_future, max_targets)
     tx, _ = training.make_optimizer(5e-4, 1e-4, 10, 1000)
     state = jax.eval_shape(lambda: training.create_train_state(jax.random.key(0), model, batch, tx))
     return _flops(training.make_train_step().lower(state, batch, jax.random.key(1)))
@@ -377,7 +380,7 @@ def run(
         model_cfg.num_layers = layers
     if matmul_dtype:
         model_cfg.matmul_dtype = matmul_dtype
-    model = run_config.make_model(model_cfg, w.graph_config.num_future)
+    model = run_config.make_model(model_cfg, w.graph_config.num_future, w.graph_config.max_targets)
     graphs = w.make_graphs(batch_size)
     host_batch = collate(graphs)
     batch = jax.device_put(host_batch)
@@ -398,7 +401,9 @@ def run(
     rss_after_compile = host_memory.current_rss_mb()
     state = training.create_train_state(jax.random.key(0), model, host_batch, tx)
     host_memory.drop_program_caches()  # the initialiser's program and its garbage
-    flops = train_step_flops(model_cfg, w.graph_config.num_future, batch)
+    flops = train_step_flops(
+        model_cfg, w.graph_config.num_future, batch, w.graph_config.max_targets
+    )
 
     def train_once():
         nonlocal state

@@ -37,6 +37,7 @@ RESUMABLE_FIELDS = (
     "data.shard_size",
     "data.num_val_scenes",
     "data.num_test_scenes",
+    "data.max_targets",
     "train.num_steps",
     "train.num_epochs",
     "train.time_limit_minutes",
@@ -88,6 +89,7 @@ def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: 
         radius_buffer_m=buffers,
         # A run saved before the switch existed built semantic edges.
         semantic_edges=data.get("semantic_edges", True),
+        max_targets=data.get("max_targets", 0),
     )
 
 
@@ -96,13 +98,18 @@ def model_name(model: ml_collections.ConfigDict) -> str:
     return model.get("name", "hdgt")
 
 
-def make_model(model: ml_collections.ConfigDict, num_future: int) -> nn.Module:
+def make_model(
+    model: ml_collections.ConfigDict, num_future: int, max_targets: int = 0
+) -> nn.Module:
     """The model of a config's model section: ``name`` picks the class (``MODELS``; default
-    "hdgt"), every other field is a constructor argument."""
+    "hdgt"), every other field is a constructor argument. HDGT also gets ``max_targets``,
+    the graphs' bound on targets per scene (``data.max_targets``, ``GraphConfig``)."""
     name = model_name(model)
     fields = {k: v for k, v in model.to_dict().items() if k != "name"}
     if name not in MODELS:
         raise ValueError(f"model.name={name!r} is not a model; choose one of {tuple(MODELS)}")
+    if MODELS[name] is HDGT:
+        fields["max_targets"] = max_targets
     return MODELS[name](**fields, num_future=num_future)
 
 
@@ -270,7 +277,7 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
     except ValueError as e:
         raise ValueError(f"data: {e}") from None
     try:
-        make_model(config.model, 1)
+        make_model(config.model, 1, data.get("max_targets", 0))
     except (TypeError, ValueError) as e:
         raise ValueError(f"model: {e}") from None
     for name in ("learning_rate", "clip_norm"):

@@ -270,6 +270,44 @@ def test_too_many_targets_is_an_error():
         build_graph(dataclasses.replace(scene, agents=a), SMALL)
 
 
+def test_targets_beyond_max_targets_are_an_error_and_the_bound_changes_no_graph():
+    scene = random_scene(5, num_agents=6)
+    targets = np.zeros(6, bool)
+    targets[[1, 3, 4]] = True
+    a = dataclasses.replace(
+        scene.agents,
+        is_target=targets,
+        valid=np.ones_like(scene.agents.valid),
+        xy=np.nan_to_num(scene.agents.xy),
+    )
+    scene = dataclasses.replace(scene, agents=a)
+    bounded = build_graph(scene, dataclasses.replace(SMALL, max_targets=3))
+    chex.assert_trees_all_equal(bounded, build_graph(scene, SMALL))
+    with pytest.raises(ValueError, match=r"'agents.is_target': 3 targets exceed max_targets=2"):
+        build_graph(scene, dataclasses.replace(SMALL, max_targets=2))
+    with pytest.raises(ValueError, match=r"GraphConfig.max_targets must be in \[0, max_agents=8\]"):
+        dataclasses.replace(SMALL, max_targets=9)
+
+
+def test_max_targets_is_in_the_cache_key_only_when_set():
+    from hdgt_jax.data.cache import cache_key
+
+    class Source:
+        def describe(self):
+            return {"name": "fixed"}
+
+    # The key of a config without a bound is the key it had before the field existed.
+    before = dataclasses.make_dataclass(
+        "GraphConfigBefore",
+        [(f.name, f.type) for f in dataclasses.fields(GraphConfig) if f.name != "max_targets"],
+    )
+    unbounded = {k: v for k, v in dataclasses.asdict(SMALL).items() if k != "max_targets"}
+    assert cache_key(Source(), SMALL) == cache_key(Source(), before(**unbounded))
+    assert cache_key(Source(), SMALL) != cache_key(
+        Source(), dataclasses.replace(SMALL, max_targets=2)
+    )
+
+
 @settings(max_examples=8, deadline=None)
 @given(seed=seeds)
 def test_more_padding_changes_no_real_content(seed):

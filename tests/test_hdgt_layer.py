@@ -6,6 +6,7 @@ import itertools
 
 import pytest
 
+from hdgt_jax.model.hdgt import layer_runs
 from hdgt_jax.model.hdgt_layer import (
     EDGE_SOURCES,
     LANE_LANE_TYPES,
@@ -69,3 +70,39 @@ def test_plans_read_only_what_the_layer_before_wrote(edge_source, use_map, heter
             assert {by_name[e].dst for e in plan.aggregate} == set(plan.nodes)
         if depth >= min_layers(relations, edge_source):
             assert unreachable_relations(relations, plans) == []
+
+
+@pytest.mark.parametrize("edge_source", EDGE_SOURCES)
+@pytest.mark.parametrize("use_map,heterogeneous,merge", SWITCHES)
+def test_target_plans_compute_at_target_rows_only_what_only_target_rows_read(
+    edge_source, use_map, heterogeneous, merge
+):
+    """``plan_layers(targets=True)``: the same updates (and so parameters) as without; what
+    a layer computes at the target rows only is read by the next layer at those rows only
+    (never as an edge source, never by an every-row update)."""
+    relations = build_relations(use_map, heterogeneous, merge)
+    by_name = {r.name: r for r in relations}
+    for depth in range(1, 7):
+        full = plan_layers(relations, depth, edge_source)
+        plans = plan_layers(relations, depth, edge_source, targets=True)
+        assert [(p.nodes, p.aggregate, p.update_edges) for p in plans] == [
+            (p.nodes, p.aggregate, p.update_edges) for p in full
+        ]
+        # Runs (parameter names) come from the target plans with and without the bound;
+        # their full plans are equal within a run too.
+        for start, stop in layer_runs(plans):
+            assert len(set(full[start:stop])) == 1
+        assert all(not p.target_nodes and not p.target_edges for p in full)
+        assert plans[-1].target_nodes == ("agent",)
+        if depth >= 2:
+            assert set(plans[-2].target_edges) == {r.name for r in relations if r.dst == "agent"}
+        for before, after in zip(plans[:-1], plans[1:], strict=True):
+            sources = {s for e in after.update_edges for s in by_name[e].sources}
+            if edge_source == "previous":
+                assert not sources & set(before.target_nodes)
+            else:
+                assert not sources & set(after.target_nodes)
+            assert set(before.target_nodes) <= set(after.target_nodes)
+            every_row = {e for e in after.aggregate if by_name[e].dst not in after.target_nodes}
+            every_row |= set(after.update_edges) - set(after.target_edges)
+            assert not every_row & set(before.target_edges)

@@ -611,3 +611,70 @@ def test_relative_edges_are_the_source_inputs_encoded_in_the_destination_frame()
     )
     assert len(rows) >= 2
     assert_close(np.asarray(edges["agent2agent"])[rows, slots], own[rows], 1e-5)
+
+
+def _few_targets(graph, count: int):
+    """``graph`` with only its first ``count`` targets left as targets."""
+    first = np.asarray(graph.agent_is_target) & (np.cumsum(graph.agent_is_target) <= count)
+    return graph.replace(agent_is_target=first)
+
+
+@pytest.mark.parametrize("switch", ["default", "paper_edges"])
+def test_bounded_targets_compute_the_same_target_outputs_and_gradients(switch):
+    """With ``max_targets`` the last layers run at the target rows only (``target_plans``):
+    the targets' outputs, the loss and every parameter gradient are those of the full model
+    with the same parameters; non-target rows are zero. Scene 1 has fewer targets than the
+    bound (fill entries), and every scene has real agents that are not targets."""
+    model, params = model_and_params(switch)
+    bounded = model.clone(max_targets=2)
+    plans = bounded.target_plans
+    assert plans[-1].target_nodes == ("agent",) and plans[-2].target_edges
+    assert [(p.nodes, p.aggregate, p.update_edges) for p in plans] == [
+        (p.nodes, p.aggregate, p.update_edges) for p in model.plans
+    ]
+    batch = collate(
+        [_few_targets(gf.random_graph(s, SIZES), n) for s, n in ((0, 2), (3, 1), (5, 2))]
+    )
+    targets = np.asarray(batch.agent_is_target)
+    assert targets.sum() == 5 and np.all((np.asarray(batch.agent_mask) & ~targets).sum(1) >= 2)
+
+    def loss(m, p):
+        traj, logits = batching.apply_batch(m.apply, p, batch)
+        out = winner_take_all_loss(
+            traj, logits, batch.agent_future, batch.agent_future_mask, batch.agent_is_target
+        )
+        return out["loss"], (traj, logits)
+
+    def run_loss(m):
+        return jax.jit(jax.value_and_grad(functools.partial(loss, m), has_aux=True))(
+            params["params"]
+        )
+
+    (want_loss, (want_traj, want_logits)), want_grads = run_loss(model)
+    (got_loss, (traj, logits)), grads = run_loss(bounded)
+    np.testing.assert_allclose(float(got_loss), float(want_loss), rtol=1e-6)
+    assert_close(np.asarray(traj)[targets], np.asarray(want_traj)[targets], 1e-5)
+    assert_close(np.asarray(logits)[targets], np.asarray(want_logits)[targets], 1e-5)
+    assert np.all(np.asarray(traj)[~targets] == 0) and np.all(np.asarray(logits)[~targets] == 0)
+
+    # Against the scale of all gradients: a gradient that is exactly zero in one program
+    # (a softmax over one real slot) is round-off in the other.
+    def flat(tree):
+        return np.concatenate([np.ravel(x) for x in jax.tree.leaves(tree)])
+
+    assert jax.tree.structure(grads) == jax.tree.structure(want_grads)
+    assert_close(flat(grads), flat(want_grads), 1e-5)
+
+
+def test_targets_beyond_the_bound_get_nan_outputs():
+    """A scene with more targets than ``max_targets`` (graph building refuses to build one)
+    gets NaN outputs at the targets beyond the bound, never a silent zero."""
+    model, params = model_and_params("default")
+    graph = _few_targets(gf.random_graph(0, SIZES), 3)
+    traj, logits = jax.jit(model.clone(max_targets=2).apply)(params, graph)
+    rows = np.flatnonzero(graph.agent_is_target)
+    assert len(rows) == 3
+    assert np.all(np.isfinite(np.asarray(traj)[rows[:2]]))
+    assert (
+        np.all(np.isnan(np.asarray(traj)[rows[2]])) and np.isnan(np.asarray(logits)[rows[2]]).all()
+    )

@@ -210,11 +210,10 @@ class _Columns(Mapping):
 
 def cache_key(source: SceneSource, graph_cfg: GraphConfig) -> str:
     """A hash of everything that decides the cached graphs (source and graph config)."""
-    spec = {
-        "format": CACHE_FORMAT_VERSION,
-        "source": source.describe(),
-        "graph": jsonable(dataclasses.asdict(graph_cfg)),
-    }
+    graph = dataclasses.asdict(graph_cfg)
+    if not graph.get("max_targets"):
+        graph.pop("max_targets", None)  # the keys of caches from before the field
+    spec = {"format": CACHE_FORMAT_VERSION, "source": source.describe(), "graph": jsonable(graph)}
     return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -68,6 +68,12 @@ def build_graph(
     lanes = _lane_nodes(scene, cfg, -origin)
     signs = _sign_nodes(scene, cfg, -origin)
     truncated = {"agents_unobserved": agents.pop("unobserved")}
+    num_targets = int(agents["is_target"].sum())
+    if cfg.max_targets and num_targets > cfg.max_targets:
+        raise ValueError(
+            f"scene {scene.scene_id!r}: field 'agents.is_target': {num_targets} targets "
+            f"exceed max_targets={cfg.max_targets}"
+        )
     target_xy = agents["ref"][agents["is_target"], :2]
     for name, nodes, limit in (
         ("agents", agents, cfg.max_agents),

@@ -42,6 +42,10 @@ class GraphConfig:
       max_in_edges: in-edge slots per destination for each edge type (K_e).
       radius_buffer_m: per ``AgentType`` buffer of the adaptive radius.
       num_history, num_future: H and F; scenes must match.
+      max_targets: at most this many prediction targets per scene (0: up to ``max_agents``);
+        a scene with more is an error. The model then computes what only the targets read
+        at their rows only (``HDGT.max_targets``, which the run passes on); it changes no
+        graph.
       semantic_edges: True: the typed radius / topology edges (paper Sec. 4.1.3). False: the
         paper's fully connected ablation (Table "Semantic"), within the same slot caps: every
         edge type's candidate sources are all real nodes of its source type (no radius, no
@@ -66,6 +70,7 @@ class GraphConfig:
         default_factory=lambda: dict(DEFAULT_RADIUS_BUFFER_M)
     )
     semantic_edges: bool = True
+    max_targets: int = 0
 
     def __post_init__(self):
         missing = set(EDGE_TYPES) - set(self.max_in_edges)
@@ -77,6 +82,11 @@ class GraphConfig:
         for name in ("lane_points", "sign_points"):
             if getattr(self, name) < 2:
                 raise ValueError(f"GraphConfig.{name} must be >= 2, got {getattr(self, name)}")
+        if not 0 <= self.max_targets <= self.max_agents:
+            raise ValueError(
+                f"GraphConfig.max_targets must be in [0, max_agents={self.max_agents}] "
+                f"(0: no bound), got {self.max_targets}"
+            )
         if not isinstance(self.semantic_edges, bool):
             raise ValueError(
                 f"GraphConfig.semantic_edges must be a bool, got {self.semantic_edges!r}"

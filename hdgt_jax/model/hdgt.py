@@ -164,10 +164,11 @@ def _relation_inputs(
 
 def layer_runs(plans: tuple[LayerPlan, ...]) -> list[tuple[int, int]]:
     """[start, stop) ranges of consecutive layers with equal plans (one scanned module each
-    when longer than one layer)."""
+    when longer than one layer); a layer that computes target rows only is its own run."""
     runs = []
     for i, plan in enumerate(plans):
-        if runs and plans[runs[-1][0]] == plan:
+        at_targets = plan.target_nodes or plan.target_edges
+        if runs and plans[runs[-1][0]] == plan and not at_targets:
             runs[-1] = (runs[-1][0], i + 1)
         else:
             runs.append((i, i + 1))
@@ -221,6 +222,14 @@ class HDGT(nn.Module):
       scan_layers: run consecutive layers with equal plans as one ``nn.scan`` (parameters
         ``layers_{i}_to_{j}``, stacked); False unrolls them (``layer_{i}``): the same function,
         compiled once per layer.
+      max_targets: at most this many prediction targets per scene (the graph builder's
+        ``GraphConfig.max_targets`` guarantees it); 0: no bound. With a bound below the
+        agent slots, what only the targets' outputs read is computed at their rows only
+        (``target_plans``: the last layer's agent update and the heads, and the edges into
+        agents of the layer before), and the outputs of non-target rows are zero. The
+        target rows' outputs and every gradient are the same as without the bound. A scene
+        with more targets gets NaN outputs for the targets beyond the bound (never a silent
+        zero).
     """
 
     hidden: int = 128
@@ -240,6 +249,7 @@ class HDGT(nn.Module):
     allow_unreachable: bool = False
     matmul_dtype: str = "float32"
     scan_layers: bool = True
+    max_targets: int = 0
 
     def __post_init__(self):
         if self.frame not in FRAMES:
@@ -263,6 +273,8 @@ class HDGT(nn.Module):
         for name in ("hidden", "num_layers", "num_heads", "num_modes", "num_future", "mlp_ratio"):
             if getattr(self, name) < 1:
                 raise ValueError(f"HDGT.{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_targets < 0:
+            raise ValueError(f"HDGT.max_targets must be >= 0 (0: no bound), got {self.max_targets}")
         if self.hidden % self.num_heads or self.hidden < 4:
             raise ValueError(
                 f"HDGT.hidden ({self.hidden}) must be >= 4 and a multiple of "
@@ -279,8 +291,24 @@ class HDGT(nn.Module):
 
     @property
     def plans(self) -> tuple[LayerPlan, ...]:
-        """Per layer, the updates that can reach the heads (``hdgt_layer.plan_layers``)."""
+        """Per layer, the updates that can reach the heads (``hdgt_layer.plan_layers``), at
+        every row (``target_plans``: at the target rows where that suffices)."""
         return plan_layers(self.relations, self.num_layers, self.edge_source)
+
+    @property
+    def target_plans(self) -> tuple[LayerPlan, ...]:
+        """``plans`` with the updates that only the targets' outputs read at their rows only
+        (``max_targets``): the same updates and parameters."""
+        return plan_layers(self.relations, self.num_layers, self.edge_source, targets=True)
+
+    @property
+    def runs(self) -> list[tuple[int, int]]:
+        """[start, stop) layer ranges, one module each (``layers_{i}_to_{j}`` when scanned,
+        else ``layer_{i}``). Taken from ``target_plans`` whether or not ``max_targets`` bounds
+        the targets, so that the bound never changes the parameter names."""
+        if not self.scan_layers:
+            return [(i, i + 1) for i in range(self.num_layers)]
+        return layer_runs(self.target_plans)
 
     def _check_reach(self) -> None:
         unreachable = unreachable_relations(self.relations, self.plans)
@@ -322,7 +350,16 @@ class HDGT(nn.Module):
         graph = jax.tree.map(jnp.asarray, graph)
         fixed = self.frame == "fixed"
         head_types = NUM_AGENT_TYPES if self.heterogeneous else 1
-        relations, plans = self.relations, self.plans
+        num_agents = graph.agent_mask.shape[0]
+        targets = None
+        if 0 < self.max_targets < num_agents // num_scenes:
+            # The target rows, then out-of-range fill: [R] (gathers clip, scatters drop).
+            targets = jnp.nonzero(
+                graph.agent_is_target, size=num_scenes * self.max_targets, fill_value=num_agents
+            )[0]
+            rows = jnp.minimum(targets, num_agents - 1)
+        relations = self.relations
+        plans = self.plans if targets is None else self.target_plans
         by_name = {r.name: r for r in relations}
         first = initial_edges(plans)
 
@@ -365,10 +402,12 @@ class HDGT(nn.Module):
             matmul_dtype=self.matmul_dtype,
         )
         keep = self.is_mutable_collection("intermediates")
-        runs = layer_runs(plans) if self.scan_layers else [(i, i + 1) for i in range(len(plans))]
+        runs = self.runs
         for start, stop in runs:
             if stop - start == 1:
-                nodes, edges = layer(plans[start], name=f"layer_{start}")(nodes, edges, inputs)
+                nodes, edges = layer(plans[start], name=f"layer_{start}")(
+                    nodes, edges, inputs, None if targets is None else rows
+                )
                 self.sow("intermediates", "edges", edges)
                 continue
             # Identical consecutive layers: one scanned body over stacked parameters, so
@@ -385,9 +424,12 @@ class HDGT(nn.Module):
                 self.sow("intermediates", "edges", jax.tree.map(lambda x, i=i: x[i], per_layer))
 
         agent = LayerNorm(name="out_norm")(nodes["agent"])
+        agent_type = graph.agent_type if targets is None else graph.agent_type[rows]
         traj, logits = TypedHeads(
             self.hidden, self.num_modes, self.num_future, head_types, name="heads"
-        )(agent, graph.agent_type)
+        )(agent, agent_type)
+        if targets is not None:
+            traj, logits = _scatter_targets(graph.agent_is_target, targets, traj, logits)
         if fixed:
             ref = _origin_refs(graph, num_scenes, graph.agent_ref.shape[0])
             traj = apply_pose(traj, geometry.delta_pose(ref, graph.agent_ref)[:, None, None])
@@ -415,6 +457,22 @@ class HDGT(nn.Module):
             src_part = gather_sources(projected, r, inputs[r.name].src)
             edges[r.name] = units[unit_name](src_part, inputs[r.name].pose)
         return edges
+
+
+def _scatter_targets(
+    is_target: chex.Array, targets: chex.Array, traj: chex.Array, logits: chex.Array
+) -> tuple[chex.Array, chex.Array]:
+    """Outputs at the target rows ``targets`` [R] (fill entries out of range) -> every row:
+    zero at non-target rows, NaN at targets beyond the bound (not in ``targets``)."""
+    n = is_target.shape[0]
+    covered = jnp.zeros(n, bool).at[targets].set(True, mode="drop")
+    missed = is_target & ~covered
+
+    def scatter(x: chex.Array) -> chex.Array:
+        full = jnp.zeros((n,) + x.shape[1:], x.dtype).at[targets].set(x, mode="drop")
+        return jnp.where(missed.reshape((n,) + (1,) * (x.ndim - 1)), jnp.nan, full)
+
+    return scatter(traj), scatter(logits)
 
 
 def _inputs_in_frame(

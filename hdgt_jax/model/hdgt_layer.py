@@ -53,6 +53,7 @@ from collections.abc import Mapping, Sequence
 import chex
 import flax.linen as nn
 import flax.struct
+import jax
 import jax.numpy as jnp
 
 from hdgt_jax.model.layers import MLP, Dense, LayerNorm, SplitDense
@@ -154,11 +155,18 @@ class LayerPlan:
       aggregate: relations (names) aggregated into those nodes.
       update_edges: relations whose edge features the layer updates (a later layer reads
         them); always a subset of ``aggregate``.
+      target_nodes: of ``nodes``, those updated at the target rows only (``HDGT.max_targets``:
+        the heads read only the targets): their relations aggregate at those rows, and the
+        layer outputs their features at those rows only.
+      target_edges: of ``update_edges``, those updated at the rows of target destinations
+        only (output at those rows only).
     """
 
     nodes: tuple[str, ...]
     aggregate: tuple[str, ...]
     update_edges: tuple[str, ...]
+    target_nodes: tuple[str, ...] = ()
+    target_edges: tuple[str, ...] = ()
 
 
 def _sources(relations: Sequence[Relation]) -> set[str]:
@@ -166,7 +174,7 @@ def _sources(relations: Sequence[Relation]) -> set[str]:
 
 
 def plan_layers(
-    relations: Sequence[Relation], num_layers: int, edge_source: str
+    relations: Sequence[Relation], num_layers: int, edge_source: str, targets: bool = False
 ) -> tuple[LayerPlan, ...]:
     """Liveness from the heads backwards: per layer, the updates that can reach them.
 
@@ -175,16 +183,23 @@ def plan_layers(
     must output relation r's edges updates them (reading r's edges and its sources' features:
     at the layer's input for ``"previous"``, after the layer's node update for
     ``"updated"``, which makes the layer update the sources too).
+
+    With ``targets`` the heads read the target agents' rows only, and liveness is tracked per
+    row set: a node type or relation needed only at the targets' rows is computed there
+    (``LayerPlan.target_nodes`` / ``target_edges``); anything read as an edge's source is
+    needed at every row. Which updates run (and so the parameters) does not change.
     """
     if edge_source not in EDGE_SOURCES:
         raise ValueError(f"edge_source must be one of {EDGE_SOURCES}, got {edge_source!r}")
-    need_nodes, need_edges = {"agent"}, set()
+    # name -> needed at every row (False: at the target rows only).
+    need_nodes: dict[str, bool] = {"agent": not targets}
+    need_edges: dict[str, bool] = {}
+    by_name = {r.name: r for r in relations}
     plans = []
     for _ in range(num_layers):
-        by_name = {r.name: r for r in relations}
-        nodes = set(need_nodes)
+        nodes = dict(need_nodes)
         if edge_source == "updated":
-            nodes |= _sources([by_name[e] for e in need_edges])
+            nodes.update(dict.fromkeys(_sources([by_name[e] for e in need_edges]), True))
         aggregate = [r for r in relations if r.dst in nodes]
         update = [r for r in relations if r.name in need_edges]
         plans.append(
@@ -192,13 +207,22 @@ def plan_layers(
                 nodes=tuple(t for t in NODE_TYPES if t in nodes),
                 aggregate=tuple(r.name for r in aggregate),
                 update_edges=tuple(r.name for r in update),
+                target_nodes=tuple(t for t in NODE_TYPES if t in nodes and not nodes[t]),
+                target_edges=tuple(r.name for r in update if not need_edges[r.name]),
             )
         )
-        need_nodes = nodes | (_sources(update) if edge_source == "previous" else set())
-        need_edges = {r.name for r in aggregate} | {r.name for r in update}
+        need_nodes = dict(nodes)
+        if edge_source == "previous":
+            need_nodes.update(dict.fromkeys(_sources(update), True))
+        edges = {r.name: nodes[r.dst] for r in aggregate}
+        for r in update:
+            edges[r.name] = edges.get(r.name, False) or need_edges[r.name]
+        need_edges = edges
     plans.reverse()
     for plan in plans:
         assert set(plan.update_edges) <= set(plan.aggregate), plan
+        for name in plan.update_edges:  # edges into target-row nodes are at those rows
+            assert by_name[name].dst not in plan.target_nodes or name in plan.target_edges
     return tuple(plans)
 
 
@@ -296,7 +320,11 @@ class RelationBlock(nn.Module):
         return self.node_in(u_norm)
 
     def __call__(
-        self, v_norm: chex.Array, edge: chex.Array, inputs: RelationInputs
+        self,
+        v_norm: chex.Array,
+        edge: chex.Array,
+        inputs: RelationInputs,
+        z_rows: chex.Array | None = None,
     ) -> tuple[chex.Array, chex.Array | None]:
         """Aggregates the relation's slots for every destination.
 
@@ -304,15 +332,23 @@ class RelationBlock(nn.Module):
           v_norm: [N_dst, H] LayerNorm-ed destination features.
           edge: [N_dst, K, H] edge features at the layer's input.
           inputs: mask and DeltaPose of the slots.
+          z_rows: int [R]: compute the edge-MLP input at these destination rows only.
 
         Returns:
           agg [N_dst, H] (zeros for a destination without a real slot) and the edge-MLP
-          input z [N_dst, K, W] for ``update_edge`` (None when ``update_edges`` is False).
+          input z [N_dst (or R), K, W] for ``update_edge`` (None when ``update_edges`` is
+          False).
         """
         h = self.hidden
         n, k = inputs.mask.shape
-        blocks = self.edge_in(self.edge_norm(edge))
-        rest = blocks[-1] if self.update_edges else None
+        edge_norm = self.edge_norm(edge)
+        if self.update_edges and z_rows is not None:
+            last = len(self.edge_in.widths) - 1
+            blocks = self.edge_in(edge_norm, only=tuple(range(last)))
+            (rest,) = self.edge_in(jnp.take(edge_norm, z_rows, axis=0), only=(last,))
+        else:
+            blocks = self.edge_in(edge_norm)
+            rest = blocks[-1] if self.update_edges else None
         if self.aggregator == "attention":
             d = h // self.num_heads
             q = self.query(v_norm).reshape(n, self.num_heads, d)
@@ -405,6 +441,7 @@ class HDGTLayer(nn.Module):
         nodes: Mapping[str, chex.Array],
         edges: Mapping[str, chex.Array],
         inputs: Mapping[str, RelationInputs],
+        rows: chex.Array | None = None,
     ) -> tuple[dict[str, chex.Array], dict[str, chex.Array]]:
         """Updates the planned nodes and edges.
 
@@ -412,23 +449,43 @@ class HDGTLayer(nn.Module):
           nodes: node type -> [N, H], the layer's input (at least what the plan reads).
           edges: relation name -> [N_dst, K, H] (at least what the plan reads).
           inputs: relation name -> its masks, DeltaPoses and source indices.
+          rows: int [R], R < N_agent: the target agents' rows, where the plan's
+            ``target_nodes`` and ``target_edges`` are computed (required when it has any).
+            Their arrays may come in at every row or already at these rows only ([R, ...]).
 
         Returns:
-          The updated nodes (``plan.nodes``) and edges (``plan.update_edges``).
+          The updated nodes (``plan.nodes``) and edges (``plan.update_edges``); those of
+          ``plan.target_nodes`` / ``plan.target_edges`` at ``rows`` only.
         """
+        plan = self.plan
+        if (plan.target_nodes or plan.target_edges) and rows is None:
+            raise ValueError(f"HDGTLayer: the plan {plan} computes target rows; pass rows")
         group = functools.partial(
             node_group, heterogeneous=self.heterogeneous, typed_map_nodes=self.typed_map_nodes
         )
         by_name = {r.name: r for r in self.relations}
-        aggregated = [by_name[n] for n in self.plan.aggregate]
-        updated = [by_name[n] for n in self.plan.update_edges]
-        read = set(self.plan.nodes)
+        aggregated = [by_name[n] for n in plan.aggregate]
+        updated = [by_name[n] for n in plan.update_edges]
+        read = set(plan.nodes)
         if self.edge_source == "previous":
             read |= _sources(updated)
         read_types = [t for t in NODE_TYPES if t in read]
         norms = {g: LayerNorm(name=f"norm_{g}") for g in dict.fromkeys(map(group, read_types))}
         normed = {t: norms[group(t)](nodes[t]) for t in read_types}
 
+        def at_rows(x: chex.Array) -> chex.Array:
+            """``x`` at the target rows (it may hold every row or those already)."""
+            return x if x.shape[0] == rows.shape[0] else jnp.take(x, rows, axis=0)
+
+        def rows_of(r: Relation) -> RelationInputs:
+            """The relation's inputs at the rows of target destinations."""
+            return jax.tree.map(at_rows, inputs[r.name])
+
+        row_inputs = {
+            r.name: rows_of(r)
+            for r in aggregated
+            if r.dst in plan.target_nodes or r.name in plan.target_edges
+        }
         updating_groups = {r.group for r in updated}
         blocks = {
             g: RelationBlock(
@@ -445,25 +502,34 @@ class HDGTLayer(nn.Module):
         aggs: dict[str, dict[str, chex.Array]] = {}
         edge_mlp_in: dict[str, chex.Array] = {}
         for r in aggregated:
-            agg, z = blocks[r.group](normed[r.dst], edges[r.name], inputs[r.name])
+            block = blocks[r.group]
+            if r.dst in plan.target_nodes:
+                agg, z = block(at_rows(normed[r.dst]), at_rows(edges[r.name]), row_inputs[r.name])
+            else:
+                z_rows = rows if r.name in plan.target_edges else None
+                agg, z = block(normed[r.dst], edges[r.name], inputs[r.name], z_rows)
             aggs.setdefault(r.dst, {})[r.group] = agg
-            if r.name in self.plan.update_edges:
+            if r.name in plan.update_edges:
                 edge_mlp_in[r.name] = z
         slots = aggregate_slots(self.relations, group)
 
-        def node_aggs(t: str) -> list[chex.Array]:
-            zeros = jnp.zeros_like(nodes[t])
+        def node_aggs(t: str, v: chex.Array) -> list[chex.Array]:
+            zeros = jnp.zeros_like(v)
             return [aggs[t].get(g, zeros) for g in slots[group(t)]]
 
         update_cls = NodeUpdate if self.aggregator == "attention" else GCNNodeUpdate
         updates = {
             g: update_cls(self.hidden, self.mlp_ratio, self.matmul_dtype, name=f"node_{g}")
-            for g in dict.fromkeys(map(group, self.plan.nodes))
+            for g in dict.fromkeys(map(group, plan.nodes))
         }
-        new_nodes = {
-            t: updates[group(t)](nodes[t], normed[t], node_aggs(t)) for t in self.plan.nodes
-        }
+        new_nodes = {}
+        for t in plan.nodes:
+            v, v_norm = nodes[t], normed[t]
+            if t in plan.target_nodes:
+                v, v_norm = at_rows(v), at_rows(v_norm)
+            new_nodes[t] = updates[group(t)](v, v_norm, node_aggs(t, v))
 
+        # Edge sources are needed at every row (``plan_layers``).
         if self.edge_source == "previous":
             src_feats = normed
         else:
@@ -480,8 +546,9 @@ class HDGTLayer(nn.Module):
                 if (r.group, s) not in projected:
                     projected[(r.group, s)] = block.project_source(src_feats[s])
             per_node = {s: projected[(r.group, s)] for s in r.sources}
-            src_part = gather_sources(per_node, r, inputs[r.name].src)
-            new_edges[r.name] = block.update_edge(
-                edges[r.name], edge_mlp_in[r.name], src_part, inputs[r.name].pose
-            )
+            edge, rel = edges[r.name], inputs[r.name]
+            if r.name in plan.target_edges:
+                edge, rel = at_rows(edge), row_inputs[r.name]
+            src_part = gather_sources(per_node, r, rel.src)
+            new_edges[r.name] = block.update_edge(edge, edge_mlp_in[r.name], src_part, rel.pose)
         return new_nodes, new_edges

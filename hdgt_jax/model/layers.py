@@ -139,7 +139,12 @@ class SplitDense(nn.Module):
     matmul_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, inputs: chex.Array) -> tuple[chex.Array, ...]:
+    def __call__(
+        self, inputs: chex.Array, only: Sequence[int] | None = None
+    ) -> tuple[chex.Array, ...]:
+        """inputs [..., C] -> one [..., widths[i]] per block; ``only``: the indices of the
+        blocks to compute (and return, in that order), e.g. when some blocks are needed on
+        fewer rows (call again on those rows)."""
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ValueError(
                 f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
@@ -153,8 +158,16 @@ class SplitDense(nn.Module):
             if self.use_bias
             else None
         )
+        if only is not None:
+            bounds = [bounds[i] for i in only]
+            # The chosen blocks' columns, one kernel (and bias) again.
+            kernel = jnp.concatenate([kernel[:, a:b] for a, b in bounds], axis=1)
+            if bias is not None:
+                bias = jnp.concatenate([bias[a:b] for a, b in bounds])
+            bounds = _block_bounds([b - a for a, b in bounds])
+        widths = tuple(b - a for a, b in bounds)
         if self.matmul_dtype == "bfloat16":
-            outs = bf16_split_matmul(x, kernel, tuple(self.widths))
+            outs = bf16_split_matmul(x, kernel, widths)
         else:
             outs = tuple(jnp.dot(x.astype(jnp.float32), kernel[:, a:b]) for a, b in bounds)
         if bias is not None:
