@@ -544,6 +544,22 @@ def test_split_dense_equals_one_dense_sliced_in_value_and_gradient(matmul_dtype)
     want = jax.jit(jax.grad(wide_loss, argnums=(0, 1)))(params, x)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+    # ``only``: the chosen blocks, in the given order (the rest of the kernel unread).
+    picked = ours.apply(params, x, only=(2, 0))
+    for got_block, i in zip(picked, (2, 0), strict=True):
+        np.testing.assert_allclose(got_block, got_blocks[i], rtol=1e-6, atol=1e-5)
+
+    def picked_loss(p):
+        return jnp.sum(jnp.sin(ours.apply(p, x, only=(2,))[0]) * weights[2])
+
+    kernel_grad = jax.jit(jax.grad(picked_loss))(params)["params"]["kernel"]
+    assert np.all(np.asarray(kernel_grad[:, : bounds[2]]) == 0)
+    np.testing.assert_allclose(
+        kernel_grad[:, bounds[2] :],
+        jax.grad(split_loss)(params, x)["params"]["kernel"][:, bounds[2] :],
+        rtol=1e-5,
+        atol=1e-4,
+    )
     with pytest.raises(ValueError, match="matmul_dtype"):
         SplitDense(widths, matmul_dtype="float16").init(jax.random.key(1), x)
 
@@ -619,13 +635,15 @@ def _few_targets(graph, count: int):
     return graph.replace(agent_is_target=first)
 
 
-@pytest.mark.parametrize("switch", ["default", "paper_edges"])
-def test_bounded_targets_compute_the_same_target_outputs_and_gradients(switch):
+def test_bounded_targets_compute_the_same_target_outputs_and_gradients():
     """With ``max_targets`` the last layers run at the target rows only (``target_plans``):
     the targets' outputs, the loss and every parameter gradient are those of the full model
     with the same parameters; non-target rows are zero. Scene 1 has fewer targets than the
-    bound (fill entries), and every scene has real agents that are not targets."""
-    model, params = model_and_params(switch)
+    bound (fill entries), and every scene has real agents that are not targets. The paper's
+    equations (``"previous"``, 3 layers) take both target paths: edges into agents updated at
+    the target rows under an every-row aggregation (layer 0) and under a target-row one
+    (layer 1); ``configs/tiny.py``'s training runs take the default's."""
+    model, params = model_and_params("paper_edges")
     bounded = model.clone(max_targets=2)
     plans = bounded.target_plans
     assert plans[-1].target_nodes == ("agent",) and plans[-2].target_edges

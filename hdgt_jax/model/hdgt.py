@@ -8,7 +8,8 @@ holding only the updates that can reach the heads, ``HDGT.plans``: the last laye
 agents only), ``out_norm`` and ``heads`` (leading axis: one parameter set per ``AgentType``).
 Consecutive layers with equal plans (from 4 layers: all but the last two) are one
 ``nn.scan`` over stacked parameters, ``layers_{i}_to_{j}`` (leading axis: the layer), so
-that compile time barely grows with depth.
+that compile time barely grows with depth. With ``max_targets`` the last layers compute at
+the target rows only what only the targets read (``HDGT.target_plans``).
 
 Ablation switches (paper Sec. 4.5-4.6):
 
@@ -340,7 +341,8 @@ class HDGT(nn.Module):
         Returns:
           traj: float32 [A, K, F, 2] positions in each agent's own frame, metres.
           logits: float32 [A, K] mode logits.
-          Rows of padded agents hold finite values that mean nothing.
+          Rows of padded agents hold finite values that mean nothing; with ``max_targets``
+          the rows of every non-target are zero (see ``max_targets``).
         """
         if graph.agent_mask.ndim != 1:
             raise ValueError(
