@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
-from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder
+from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, PointNet, SignEncoder
 from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.model.layers import Dense, LayerNorm, SplitDense, bf16_matmul
@@ -696,3 +696,44 @@ def test_targets_beyond_the_bound_get_nan_outputs():
     assert (
         np.all(np.isnan(np.asarray(traj)[rows[2]])) and np.isnan(np.asarray(logits)[rows[2]]).all()
     )
+
+
+class _ConcatPointNet(nn.Module):
+    """The PointNet as the paper writes it: the second layer reads the concatenation."""
+
+    hidden: int
+    matmul_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, feats):
+        h = nn.relu(LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
+        pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
+        h = Dense(self.hidden, matmul_dtype=self.matmul_dtype, name="dense_1")(
+            jnp.concatenate([h, pooled], axis=-1)
+        )
+        return jnp.max(nn.relu(LayerNorm(name="norm_1")(h)), axis=1)
+
+
+@pytest.mark.parametrize("matmul_dtype", ["float32", "bfloat16"])
+def test_pointnet_second_layer_equals_the_dense_of_the_concatenation(matmul_dtype):
+    """``PointPoolDense`` (per-point plus per-node matmul) is the paper's Dense over
+    concat[h, pooled]: same parameter tree and initialisation, outputs and gradients."""
+    feats = jax.random.normal(jax.random.key(0), (6, 5, 4))
+    ours = PointNet(16, matmul_dtype)
+    ref = _ConcatPointNet(16, matmul_dtype)
+    params = ours.init(jax.random.key(1), feats)
+    chex.assert_trees_all_equal(params, ref.init(jax.random.key(1), feats))
+    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.key(2), p.shape), params)
+    weight = jax.random.normal(jax.random.key(3), (6, 16))
+
+    def loss(module):
+        return lambda p, x: jnp.sum(jnp.sin(module.apply(p, x)) * weight)
+
+    np.testing.assert_allclose(ours.apply(params, feats), ref.apply(params, feats), atol=1e-5)
+    got = jax.jit(jax.grad(loss(ours), argnums=(0, 1)))(params, feats)
+    want = jax.jit(jax.grad(loss(ref), argnums=(0, 1)))(params, feats)
+    # bfloat16: the pooled part's cotangent is rounded after its sum over the points instead
+    # of per point, which differs at bfloat16 resolution.
+    rtol = 1e-5 if matmul_dtype == "float32" else 2e-2
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert_close(np.asarray(a), np.asarray(b), rtol)

@@ -25,7 +25,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax.model.layers import MLP, Dense, LayerNorm
+from hdgt_jax.model.layers import MLP, Dense, LayerNorm, bf16_matmul
 from hdgt_jax.types import LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
@@ -106,6 +106,29 @@ def polyline_point_features(points: chex.Array, closed: chex.Array) -> chex.Arra
     return jnp.concatenate([points, _unit(tangent)], axis=-1)
 
 
+class PointPoolDense(nn.Module):
+    """``Dense(features)`` of ``concat[x, broadcast(pooled)]`` over the points, computed as a
+    per-point matmul of ``x`` plus a per-node matmul of ``pooled`` broadcast over the points:
+    the same parameters (``kernel`` [2C, F], ``bias``) and initialisation as that ``Dense``,
+    without the concatenated [N, P, 2C] array and with half of its matmul's FLOPs."""
+
+    features: int
+    matmul_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: chex.Array, pooled: chex.Array) -> chex.Array:
+        """x: [N, P, C]; pooled: [N, C] -> [N, P, features]."""
+        n, p, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (2 * c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        if self.matmul_dtype == "bfloat16":
+            matmul = bf16_matmul
+        else:
+            matmul = jnp.dot
+        per_point = matmul(x.reshape(n * p, c), kernel[:c]).reshape(n, p, self.features)
+        return per_point + (matmul(pooled, kernel[c:]) + bias)[:, None]
+
+
 class PointNet(nn.Module):
     """Two simplified PointNet layers: per-point MLP, max-pool, concat back; final max-pool."""
 
@@ -116,10 +139,9 @@ class PointNet(nn.Module):
     def __call__(self, feats: chex.Array) -> chex.Array:
         """feats: [N, P, C] -> [N, hidden]."""
         h = nn.relu(LayerNorm(name="norm_0")(Dense(self.hidden // 2, name="dense_0")(feats)))
-        pooled = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)
-        h = jnp.concatenate([h, pooled], axis=-1)
-        dense_1 = Dense(self.hidden, matmul_dtype=self.matmul_dtype, name="dense_1")
-        h = nn.relu(LayerNorm(name="norm_1")(dense_1(h)))
+        # The second layer reads concat[h, max over points of h] (``PointPoolDense``).
+        dense_1 = PointPoolDense(self.hidden, self.matmul_dtype, name="dense_1")
+        h = nn.relu(LayerNorm(name="norm_1")(dense_1(h, jnp.max(h, axis=1))))
         return jnp.max(h, axis=1)
 
 

@@ -41,9 +41,10 @@ Only what can reach the heads is computed and has parameters: ``plan_layers`` wa
 layers backwards from the agent features the heads read (the last layer updates agents
 only; with ``"previous"`` the lane / sign updates of the second-to-last layer are unused
 too). With ``targets`` (``HDGT.max_targets``) liveness is tracked per row set as well: the
-heads read the target agents only, so the last layer updates agents at the target rows only
-and the layer before updates the edges into agents there (``LayerPlan.target_nodes`` /
-``target_edges``). The paper's width is ``mlp_ratio=4`` (the authors' release: 3H -> 4H -> H edge MLPs).
+heads read the target agents only, so the last layer updates agents at the target rows
+only and the layer before updates the edges into agents there (``LayerPlan.target_nodes``
+/ ``target_edges``). The paper's width is ``mlp_ratio=4`` (the authors' release: 3H -> 4H
+-> H edge MLPs).
 """
 
 from __future__ import annotations
