@@ -288,9 +288,7 @@ def evaluate(
     if restore is None:
         model, params, step, num_modes = ConstantVelocity(dt=float(source.dt)), {}, None, 1
     else:
-        model = run_config.make_model(
-            config.model, source.num_future, config.data.get("max_targets", 0)
-        )
+        model = run_config.run_model(config, source.num_future)
         sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
         state, step = run_config.restore_state(restore, config, model, sample, mesh, checkpoint)
         restore.close()

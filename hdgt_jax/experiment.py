@@ -106,9 +106,7 @@ def _train(
     train_source, train_split = run_config.load_split(config, workdir, "train", progress=chief)
     _, val_split = run_config.load_split(config, workdir, "val", progress=chief)
     sched = run_config.schedule(config, len(train_split))
-    model = run_config.make_model(
-        config.model, train_source.num_future, config.data.get("max_targets", 0)
-    )
+    model = run_config.run_model(config, train_source.num_future)
     tx, _ = training.make_optimizer(
         config.optim.learning_rate,
         config.optim.weight_decay,

@@ -104,9 +104,7 @@ class Predictor:
         self.config = config
         self.dt, self.num_history, self.num_future = run_steps(config)
         self.graph_config = run_config.graph_config(config.data, self.num_history, self.num_future)
-        self.model = run_config.make_model(
-            config.model, self.num_future, config.data.get("max_targets", 0)
-        )
+        self.model = run_config.run_model(config, self.num_future)
         self.num_modes = int(config.model.num_modes)
         self.batch_size = int(batch_size or config.train.eval_batch_size)
         if self.batch_size < 1:

@@ -113,6 +113,12 @@ def make_model(
     return MODELS[name](**fields, num_future=num_future)
 
 
+def run_model(config: ml_collections.ConfigDict, num_future: int) -> nn.Module:
+    """The run's model: its model section, with the data section's bound on targets per
+    scene (``data.max_targets``; configs saved before the field have none)."""
+    return make_model(config.model, num_future, config.data.get("max_targets", 0))
+
+
 def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
     return config.data.cache_dir or os.path.join(workdir, "cache")
 
@@ -277,7 +283,7 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
     except ValueError as e:
         raise ValueError(f"data: {e}") from None
     try:
-        make_model(config.model, 1, data.get("max_targets", 0))
+        run_model(config, 1)
     except (TypeError, ValueError) as e:
         raise ValueError(f"model: {e}") from None
     for name in ("learning_rate", "clip_norm"):

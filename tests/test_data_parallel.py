@@ -27,7 +27,7 @@ from hdgt_jax.data import pipeline
 assert jax.device_count() == 2, jax.devices()
 config = tiny.get_config()
 source, split = run_config.load_split(config, sys.argv[1], "train", progress=False)
-model = run_config.make_model(config.model, source.num_future)
+model = run_config.run_model(config, source.num_future)  # bounded targets (tiny: 2)
 tx, _ = training.make_optimizer(1e-3, 1e-4, 0, 10)  # no warm-up: lr > 0 at step 0
 batch = split.batch(np.arange(4))
 # Any fixed parameters will do (and skip compiling the initialiser).

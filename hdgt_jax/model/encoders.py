@@ -121,10 +121,7 @@ class PointPoolDense(nn.Module):
         n, p, c = x.shape
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (2 * c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        if self.matmul_dtype == "bfloat16":
-            matmul = bf16_matmul
-        else:
-            matmul = jnp.dot
+        matmul = bf16_matmul if self.matmul_dtype == "bfloat16" else jnp.dot
         per_point = matmul(x.reshape(n * p, c), kernel[:c]).reshape(n, p, self.features)
         return per_point + (matmul(pooled, kernel[c:]) + bias)[:, None]
 
