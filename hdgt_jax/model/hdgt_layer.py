@@ -485,11 +485,13 @@ class HDGTLayer(nn.Module):
             """The relation's inputs at the rows of target destinations."""
             return jax.tree.map(at_rows, inputs[r.name])
 
-        row_inputs = {
-            r.name: rows_of(r)
-            for r in aggregated
-            if r.dst in plan.target_nodes or r.name in plan.target_edges
-        }
+        # Each array needed at the target rows is gathered once.
+        at_targets = [
+            r for r in aggregated if r.dst in plan.target_nodes or r.name in plan.target_edges
+        ]
+        row_inputs = {r.name: rows_of(r) for r in at_targets}
+        row_edges = {r.name: at_rows(edges[r.name]) for r in at_targets}
+        row_normed = {t: at_rows(normed[t]) for t in plan.target_nodes}
         updating_groups = {r.group for r in updated}
         blocks = {
             g: RelationBlock(
@@ -508,7 +510,7 @@ class HDGTLayer(nn.Module):
         for r in aggregated:
             block = blocks[r.group]
             if r.dst in plan.target_nodes:
-                agg, z = block(at_rows(normed[r.dst]), at_rows(edges[r.name]), row_inputs[r.name])
+                agg, z = block(row_normed[r.dst], row_edges[r.name], row_inputs[r.name])
             else:
                 z_rows = rows if r.name in plan.target_edges else None
                 agg, z = block(normed[r.dst], edges[r.name], inputs[r.name], z_rows)
@@ -530,7 +532,7 @@ class HDGTLayer(nn.Module):
         for t in plan.nodes:
             v, v_norm = nodes[t], normed[t]
             if t in plan.target_nodes:
-                v, v_norm = at_rows(v), at_rows(v_norm)
+                v, v_norm = at_rows(v), row_normed[t]
             new_nodes[t] = updates[group(t)](v, v_norm, node_aggs(t, v))
 
         # Edge sources are needed at every row (``plan_layers``).
@@ -552,7 +554,7 @@ class HDGTLayer(nn.Module):
             per_node = {s: projected[(r.group, s)] for s in r.sources}
             edge, rel = edges[r.name], inputs[r.name]
             if r.name in plan.target_edges:
-                edge, rel = at_rows(edge), row_inputs[r.name]
+                edge, rel = row_edges[r.name], row_inputs[r.name]
             src_part = gather_sources(per_node, r, rel.src)
             new_edges[r.name] = block.update_edge(edge, edge_mlp_in[r.name], src_part, rel.pose)
         return new_nodes, new_edges
