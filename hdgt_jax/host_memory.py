@@ -14,6 +14,7 @@ import ctypes
 import ctypes.util
 import functools
 import gc
+import os
 import resource
 import sys
 
@@ -53,6 +54,22 @@ def drop_program_caches() -> None:
 
     jax.clear_caches()
     release_freed_memory()
+
+
+def compile_options() -> dict[str, bool]:
+    """Compiler options for the model's programs (train, eval and predict steps): on the CPU,
+    XLA's classic loop emitters. The fusion emitters, XLA's CPU default, need about a
+    gigabyte more working memory to compile the 3-layer train step (1.55 against 0.54 GB,
+    ``benchmarks/NOTES.md``, attempt 20), which was the process's peak; the classic ones
+    ran the 3-layer step as fast and the 6-layer step 13 % slower. An
+    ``xla_cpu_use_fusion_emitters`` setting in ``XLA_FLAGS`` takes precedence."""
+    import jax  # noqa: PLC0415 (the module's other functions work without JAX)
+
+    if jax.default_backend() != "cpu" or "xla_cpu_use_fusion_emitters" in os.environ.get(
+        "XLA_FLAGS", ""
+    ):
+        return {}
+    return {"xla_cpu_use_fusion_emitters": False}
 
 
 def current_rss_mb() -> float:

@@ -9,6 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hdgt_jax import host_memory
 from hdgt_jax.model import batching
 from hdgt_jax.ops import geometry
 from hdgt_jax.types import Batch, Prediction
@@ -39,4 +40,4 @@ def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
             target_mask=batch.agent_is_target,
         )
 
-    return jax.jit(predict)
+    return jax.jit(predict, compiler_options=host_memory.compile_options())

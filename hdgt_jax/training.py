@@ -228,14 +228,12 @@ def create_train_state(
         # The initialiser runs once per run, and its hundreds of random draws make it the
         # most expensive program to compile after the train step: on the CPU, compile it
         # without backend optimisation (about 2.5x faster to compile; same distribution,
-        # values may differ from an optimised build in the last bits), and with XLA's
-        # classic loop emitters, whose compilation needs a fraction of the memory of the
-        # fusion emitters' (the initialiser's compile peak: about 190 MB less).
+        # values may differ from an optimised build in the last bits), and like the other
+        # programs with XLA's classic loop emitters (``host_memory.compile_options``; the
+        # initialiser's compile peak: about 190 MB less).
         cpu = jax.default_backend() == "cpu"
         options = (
-            {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
-            if cpu
-            else {}
+            {"xla_backend_optimization_level": 0, **host_memory.compile_options()} if cpu else {}
         )
         variables = init.lower(rng, scene).compile(compiler_options=options)(rng, scene)
         host_memory.release_freed_memory()
@@ -397,7 +395,7 @@ def make_train_step(
             step_metrics["learning_rate"] = learning_rate
         return state, step_metrics
 
-    return jax.jit(train_step, donate_argnums=0)
+    return jax.jit(train_step, donate_argnums=0, compiler_options=host_memory.compile_options())
 
 
 @functools.lru_cache(maxsize=16)
@@ -414,4 +412,4 @@ def make_eval_step(
         traj, logits = _forward(model.apply, params, batch)
         return _accumulate(traj, logits, batch, miss_threshold_m)
 
-    return jax.jit(eval_step)
+    return jax.jit(eval_step, compiler_options=host_memory.compile_options())

@@ -81,3 +81,12 @@ def test_release_freed_memory_returns_a_fragmented_heap_to_the_os():
     after = host_memory.current_rss_mb()
     assert before - after > 100, (before, after)
     del keep
+
+
+def test_compile_options_choose_the_classic_emitters_on_the_cpu_unless_xla_flags_do(
+    monkeypatch,
+):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    assert host_memory.compile_options() == {"xla_cpu_use_fusion_emitters": False}
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert host_memory.compile_options() == {}
