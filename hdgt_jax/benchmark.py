@@ -460,6 +460,9 @@ def run(
         "padding_efficiency": padding_efficiency(host_batch),
         "graph_build_ms_per_scene": graph_building_ms(),
         "devices": [str(d) for d in jax.devices()],
+        # How the programs were compiled (``host_memory.compile_options``; XLA_FLAGS win).
+        "compile_options": host_memory.compile_options(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
 
 
@@ -474,7 +477,8 @@ def format_report(r: Mapping[str, Any]) -> str:
         f"workload {r['workload']}: hidden {r['hidden']}, {r['layers']} layers, batch {b}, "
         f"{r['params'] / 1e6:.2f} M parameters, {r['matmul_dtype']} matmuls "
         f"({', '.join(r['devices'])})",
-        f"compile: train step {r['compile_s']:.1f} s, predict {r['compile_predict_s']:.1f} s",
+        f"compile: train step {r['compile_s']:.1f} s, predict {r['compile_predict_s']:.1f} s "
+        f"(options {r['compile_options']}, XLA_FLAGS {r['xla_flags']!r})",
         f"train step: {t['median']:.3f} s per batch (min {t['min']:.3f}, max {t['max']:.3f}; "
         f"{r['repeats']} runs) = {t['median'] / b:.3f} s per scene, "
         f"{r['train_scenes_per_s']:.1f} scenes/s",
