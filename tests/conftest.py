@@ -8,9 +8,10 @@ which share a group, and so one worker, the cache and the run.
 The suite's time is mostly XLA compiling tiny models, so the tests (and the processes they
 start) compile with XLA's classic loop emitters (``TEST_XLA_FLAGS``): 10-50 % less compile
 time for the same programs (the flag changes how kernels are generated, not the HLO), and
-slower kernels, which tiny models do not notice. Set ``XLA_FLAGS`` yourself (``XLA_FLAGS=
-python -m pytest``) to run the suite with other flags, e.g. XLA's defaults; the benchmark
-(``python -m hdgt_jax.benchmark``) measures the defaults. (Not
+slower kernels, which tiny models do not notice. The model's own programs use these
+emitters on the CPU anyway (``host_memory.compile_options``); the flag extends them to every
+other program. Set ``XLA_FLAGS`` yourself to run the suite with other flags, e.g.
+``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true python -m pytest`` for XLA's defaults. (Not
 ``--xla_backend_optimization_level=0``, which would halve the compile time again: with it,
 XLA's fused kernels returned NaN gradients that op-by-op execution of the same program does
 not, ``benchmarks/NOTES.md``.)
