@@ -25,7 +25,7 @@ from hdgt_jax.model import batching
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, PointNet, SignEncoder
 from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
-from hdgt_jax.model.layers import Dense, LayerNorm, SplitDense, bf16_matmul
+from hdgt_jax.model.layers import Dense, LayerNorm, SplitDense, bf16_matmul, layer_norm
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
@@ -338,6 +338,60 @@ def test_destination_without_real_slot_aggregates_zeros(aggregator):
     assert np.all(np.abs(np.asarray(agg)[mask.any(1)]).sum(-1) > 0)
 
 
+def test_attention_with_per_destination_projections_is_the_per_slot_formula():
+    """RelationBlock applies the key and value projections per destination (attempt 23):
+    against the per-slot formula (key, value and edge-MLP input of every slot from one
+    kernel), in value and in every gradient, with garbage in the padded slots that must
+    reach neither (large but finite: a LayerNorm's gradient over a non-finite row is NaN
+    whatever masks follow it, in the per-slot form too)."""
+    n, k, h, heads = 5, 4, 16, 4
+    d = h // heads
+    rng = np.random.default_rng(3)
+    mask = rng.random((n, k)) < 0.6
+    mask[1] = False  # a destination without a real slot
+    inputs = RelationInputs(mask=mask, pose=rng.normal(size=(n, k, 4)).astype(np.float32), src=())
+    block = RelationBlock(h, heads, "attention", update_edges=True)
+    v = rng.normal(size=(n, h)).astype(np.float32)
+    e = rng.normal(size=(n, k, h)).astype(np.float32)
+    params = gf.random_params(block, v, e, inputs)
+    e_bad = np.where(mask[..., None], e, 1e3 * rng.normal(size=e.shape)).astype(np.float32)
+
+    def reference(params, v, e):
+        p = params["params"]
+        x = layer_norm(e, p["edge_norm"]["scale"], p["edge_norm"]["bias"], 1e-6)
+        out = x @ p["edge_in"]["kernel"] + p["edge_in"]["bias"]  # [n, k, 2h + w]
+        key, val, z = out[..., :h], out[..., h : 2 * h], out[..., 2 * h :]
+        q = (v @ p["query"]["kernel"]).reshape(n, heads, d)
+        scores = jnp.sum(q[:, None] * key.reshape(n, k, heads, d), -1) / np.sqrt(d)
+        scores = jnp.where(mask[..., None], scores, -jnp.inf)
+        w = jax.nn.softmax(scores, axis=1)
+        w = jnp.where(mask.any(1)[:, None, None], w, 0.0)
+        val = jnp.where(mask[..., None], val, 0.0).reshape(n, k, heads, d)
+        return jnp.sum(w[..., None] * val, axis=1).reshape(n, h), z
+
+    def loss(fn, params, v, e):
+        agg, z = fn(params, v, e)
+        z = jnp.where(mask[..., None], z, 0.0)
+        return jnp.sum(jnp.sin(agg)) + jnp.sum(jnp.cos(z))
+
+    ours = lambda params, v, e: block.apply(params, v, e, inputs)  # noqa: E731
+    agg, z = jax.jit(ours)(params, v, e_bad)
+    ref_agg, ref_z = reference(params, v, e)
+    np.testing.assert_allclose(agg, ref_agg, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(z)[mask], np.asarray(ref_z)[mask], rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(agg)[1] == 0.0)
+    # Non-finite padded features leave the values alone (no 0 * inf).
+    e_nan = np.where(mask[..., None], e, np.float32(np.nan))
+    e_nan[0, ~mask[0]] = np.inf
+    np.testing.assert_allclose(jax.jit(ours)(params, v, e_nan)[0], ref_agg, rtol=1e-5, atol=1e-6)
+    grads = jax.jit(jax.grad(functools.partial(loss, ours), argnums=(0, 1, 2)))(params, v, e_bad)
+    ref_grads = jax.grad(functools.partial(loss, reference), argnums=(0, 1, 2))(params, v, e)
+    chex.assert_tree_all_finite(grads)
+    assert np.all(np.asarray(grads[2])[~mask] == 0.0)  # nothing flows into padded slots
+    for ours_g, ref_g in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True):
+        np.testing.assert_allclose(ours_g, ref_g, rtol=1e-4, atol=1e-5)
+
+
 def test_invalid_switch_values_raise():
     with pytest.raises(ValueError, match="frame"):
         HDGT(frame="global")
@@ -560,6 +614,13 @@ def test_split_dense_equals_one_dense_sliced_in_value_and_gradient(matmul_dtype)
         rtol=1e-5,
         atol=1e-4,
     )
+    # ``weights_only``: the chosen blocks' kernel and bias columns, nothing computed.
+    (k2, b2), (k0, b0) = ours.apply(params, x, only=(2, 0), weights_only=True)
+    p = params["params"]
+    np.testing.assert_array_equal(k2, p["kernel"][:, bounds[2] :])
+    np.testing.assert_array_equal(b2, p["bias"][bounds[2] :])
+    np.testing.assert_array_equal(k0, p["kernel"][:, : bounds[1]])
+    np.testing.assert_array_equal(b0, p["bias"][: bounds[1]])
     with pytest.raises(ValueError, match="matmul_dtype"):
         SplitDense(widths, matmul_dtype="float16").init(jax.random.key(1), x)
 

@@ -13,7 +13,6 @@ from hypothesis import strategies as st
 from hdgt_jax.ops.segment import (
     masked_segment_softmax,
     masked_segment_sum,
-    masked_segment_weighted_sum,
 )
 
 N, K, HEADS, D = 7, 5, 3, 4
@@ -92,7 +91,7 @@ def test_extreme_real_scores_do_not_overflow():
     assert np.all(got[0] == 0.0)
 
 
-def test_masked_sum_and_weighted_sum():
+def test_masked_sum():
     rng = np.random.default_rng(0)
     values = rng.normal(size=(N, K, HEADS, D)).astype(np.float32)
     mask = rng.random((N, K)) < 0.5
@@ -102,9 +101,3 @@ def test_masked_sum_and_weighted_sum():
     for n in range(N):
         expected = values[n, mask[n]].sum(0) if mask[n].any() else np.zeros((HEADS, D))
         np.testing.assert_allclose(total[n], expected, rtol=1e-5, atol=1e-6)
-
-    weights = np.asarray(softmax(rng.normal(size=(N, K, HEADS)).astype(np.float32), mask))
-    got = np.asarray(jax.jit(masked_segment_weighted_sum)(weights, values, mask))
-    expected = np.einsum("nkh,nkhd->nhd", weights, np.where(mask[..., None, None], values, 0))
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
-    assert np.all(got[3] == 0.0)

@@ -18,8 +18,9 @@ Per layer, from node features v and edge features e (pre-LayerNorm residual bloc
 the paper's Transformer equations; W = ``mlp_ratio`` * H):
 
   for every relation r into node type n, with query q = W_q LN(v) and, per slot,
-    [k | val | z] = W_e LN(e) + b   (one kernel, one matmul per block: key, value, edge-MLP input),
-  agg_r = sum_k softmax_k(q . k / sqrt(d)) val   (per head; zero without a real slot),
+    [k | val | z] = W_e LN(e) + b   (one kernel: key, value, edge-MLP input),
+  agg_r = sum_k softmax_k(q . k / sqrt(d)) val   (per head; zero without a real slot;
+    computed with the key and value blocks applied per destination, ``RelationBlock._attend``),
   v' = v + MLP_n(concat_r agg_r),   v'' = v' + FFN_n(LN(v'))   (FFN: H -> W -> H),
   e' = e + W_2 ReLU(z + W_u LN(u)[src] + W_p DeltaPose)   (H -> W -> H; W_u LN(u) per node).
 
@@ -64,7 +65,6 @@ from hdgt_jax.model.layers import MLP, Dense, LayerNorm, SplitDense
 from hdgt_jax.ops.segment import (
     masked_segment_softmax,
     masked_segment_sum,
-    masked_segment_weighted_sum,
 )
 from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, EdgeType
 
@@ -343,30 +343,55 @@ class RelationBlock(nn.Module):
           input z [N_dst (or R), K, W] for ``update_edge`` (None when ``update_edges`` is
           False).
         """
-        h = self.hidden
-        n, k = inputs.mask.shape
         edge_norm = self.edge_norm(edge)
-        if self.update_edges and z_rows is not None:
-            last = len(self.edge_in.widths) - 1
-            blocks = self.edge_in(edge_norm, only=tuple(range(last)))
-            (rest,) = self.edge_in(jnp.take(edge_norm, z_rows, axis=0), only=(last,))
-        else:
-            blocks = self.edge_in(edge_norm)
-            rest = blocks[-1] if self.update_edges else None
+        last = len(self.edge_in.widths) - 1
+        rest = None
+        if self.update_edges:
+            z_in = edge_norm if z_rows is None else jnp.take(edge_norm, z_rows, axis=0)
+            (rest,) = self.edge_in(z_in, only=(last,))
         if self.aggregator == "attention":
-            d = h // self.num_heads
-            q = self.query(v_norm).reshape(n, self.num_heads, d)
-            key = blocks[0].reshape(n, k, self.num_heads, d)
-            val = blocks[1].reshape(n, k, self.num_heads, d)
-            # Elementwise product and sum over d (no batched-matmul transposes, see
-            # ``masked_segment_weighted_sum``).
-            scores = jnp.sum(q[:, None] * key, axis=-1) / math.sqrt(d)
-            weights = masked_segment_softmax(scores, inputs.mask)
-            agg = masked_segment_weighted_sum(weights, val, inputs.mask).reshape(n, h)
+            key, value = self.edge_in(edge_norm, only=(0, 1), weights_only=True)
+            agg = self._attend(self.query(v_norm), edge_norm, inputs.mask, key, value)
         else:
-            message = self.message_out(nn.relu(blocks[0]))
+            (message_in,) = self.edge_in(edge_norm, only=(0,))
+            message = self.message_out(nn.relu(message_in))
             agg = masked_segment_sum(message, inputs.mask)
         return agg, rest
+
+    def _attend(
+        self,
+        q: chex.Array,
+        x: chex.Array,
+        mask: chex.Array,
+        key: tuple[chex.Array, chex.Array],
+        value: tuple[chex.Array, chex.Array],
+    ) -> chex.Array:
+        """Multi-head attention of queries q [N, H] over the slots' normalised edge features
+        x [N, K, C], with key and value projections (kernel [C, H], bias [H]) applied per
+        destination instead of per slot; -> agg [N, H].
+
+        Both projections are linear, so q . (W_k x + b_k) = (W_k^T q) . x + q . b_k and
+        sum_k w_k (W_v x_k + b_v) = W_v (sum_k w_k x_k) + b_v sum_k w_k: the key and value
+        of every slot ([N, K, H] each, with their products and gradients) are never formed,
+        and the projections cost N instead of N*K rows (``benchmarks/NOTES.md``, attempt
+        23). The products with x are batched over destinations, contracting C or K.
+        """
+        n, k, c = x.shape
+        heads = self.num_heads
+        d = self.hidden // heads
+        hi = jax.lax.Precision.HIGHEST
+        (wk, bk), (wv, bv) = key, value
+        q = q.reshape(n, heads, d)
+        q_in = jnp.einsum("njd,cjd->njc", q, wk.reshape(c, heads, d), precision=hi)
+        q_bias = jnp.einsum("njd,jd->nj", q, bk.reshape(heads, d), precision=hi)
+        # Padded slots may hold anything: drop them before they meet a weight of 0.
+        x = jnp.where(mask[:, :, None], x, 0.0)
+        scores = jnp.einsum("nkc,njc->nkj", x, q_in, precision=hi) + q_bias[:, None]
+        weights = masked_segment_softmax(scores / math.sqrt(d), mask)  # [N, K, heads]
+        pooled = jnp.einsum("nkj,nkc->njc", weights, x, precision=hi)  # [N, heads, C]
+        agg = jnp.einsum("njc,cjd->njd", pooled, wv.reshape(c, heads, d), precision=hi)
+        agg = agg + jnp.sum(weights, axis=1)[..., None] * bv.reshape(heads, d)
+        return agg.reshape(n, self.hidden)
 
     def update_edge(
         self, edge: chex.Array, z: chex.Array, src_part: chex.Array, pose: chex.Array

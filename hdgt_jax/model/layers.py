@@ -140,11 +140,13 @@ class SplitDense(nn.Module):
 
     @nn.compact
     def __call__(
-        self, inputs: chex.Array, only: Sequence[int] | None = None
+        self, inputs: chex.Array, only: Sequence[int] | None = None, weights_only: bool = False
     ) -> tuple[chex.Array, ...]:
         """inputs [..., C] -> one [..., widths[i]] per block; ``only``: the indices of the
         blocks to compute (and return, in that order), e.g. when some blocks are needed on
-        fewer rows (call again on those rows)."""
+        fewer rows (call again on those rows). ``weights_only``: return each chosen block's
+        (kernel [C, widths[i]], bias [widths[i]] or None) instead, for a caller that applies
+        them in another order (nothing is computed from ``inputs`` but its width)."""
         if self.matmul_dtype not in MATMUL_DTYPES:
             raise ValueError(
                 f"matmul_dtype must be one of {MATMUL_DTYPES}, got {self.matmul_dtype!r}"
@@ -158,6 +160,12 @@ class SplitDense(nn.Module):
             if self.use_bias
             else None
         )
+        if weights_only:
+            chosen = range(len(bounds)) if only is None else only
+            return tuple(
+                (kernel[:, a:b], None if bias is None else bias[a:b])
+                for a, b in (bounds[i] for i in chosen)
+            )
         if only is not None:
             bounds = [bounds[i] for i in only]
             # The chosen blocks' columns, one kernel (and bias) again.

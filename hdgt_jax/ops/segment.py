@@ -53,26 +53,3 @@ def masked_segment_sum(values: chex.Array, mask: chex.Array) -> chex.Array:
     chex.assert_shape(mask, values.shape[:2])
     m = mask.reshape(mask.shape + (1,) * (values.ndim - 2))
     return jnp.sum(jnp.where(m, values, 0.0), axis=1)
-
-
-def masked_segment_weighted_sum(
-    weights: chex.Array, values: chex.Array, mask: chex.Array
-) -> chex.Array:
-    """Per-head weighted sum of the real slots: ``out[n, h] = sum_k w[n, k, h] v[n, k, h]``.
-
-    Args:
-      weights: float [N, K, heads] (e.g. from ``masked_segment_softmax``).
-      values: float [N, K, heads, D].
-      mask: bool [N, K] real slots; padded values are dropped with a select, so even a
-        non-finite padded value cannot turn into NaN through ``0 * inf``.
-
-    Returns:
-      float [N, heads, D]; zeros for rows without a real slot.
-    """
-    chex.assert_rank(values, 4)
-    chex.assert_shape(weights, values.shape[:3])
-    chex.assert_shape(mask, values.shape[:2])
-    values = jnp.where(mask[:, :, None, None], values, 0.0)
-    # A broadcast product and a sum over K, not an einsum: as a batched matmul ([N, heads]
-    # batches of K x D) XLA would first transpose the values to put the batch axes first.
-    return jnp.sum(weights[..., None] * values, axis=1)
