@@ -374,24 +374,27 @@ class RelationBlock(nn.Module):
         sum_k w_k (W_v x_k + b_v) = W_v (sum_k w_k x_k) + b_v sum_k w_k: the key and value
         of every slot ([N, K, H] each, with their products and gradients) are never formed,
         and the projections cost N instead of N*K rows (``benchmarks/NOTES.md``, attempt
-        23). The products with x are batched over destinations, contracting C or K.
+        23). The products with x are batched over destinations, contracting C or K; the
+        per-head projections are one 2-D matmul per head (as einsums batched over heads,
+        XLA transposes their operands).
         """
-        n, k, c = x.shape
+        n = x.shape[0]
         heads = self.num_heads
         d = self.hidden // heads
         hi = jax.lax.Precision.HIGHEST
         (wk, bk), (wv, bv) = key, value
-        q = q.reshape(n, heads, d)
-        q_in = jnp.einsum("njd,cjd->njc", q, wk.reshape(c, heads, d), precision=hi)
-        q_bias = jnp.einsum("njd,jd->nj", q, bk.reshape(heads, d), precision=hi)
+        cols = [slice(j * d, (j + 1) * d) for j in range(heads)]
+        q_in = jnp.stack([jnp.dot(q[:, j], wk[:, j].T, precision=hi) for j in cols], axis=1)
+        q_bias = jnp.sum((q * bk).reshape(n, heads, d), axis=-1)
         # Padded slots may hold anything: drop them before they meet a weight of 0.
         x = jnp.where(mask[:, :, None], x, 0.0)
         scores = jnp.einsum("nkc,njc->nkj", x, q_in, precision=hi) + q_bias[:, None]
         weights = masked_segment_softmax(scores / math.sqrt(d), mask)  # [N, K, heads]
         pooled = jnp.einsum("nkj,nkc->njc", weights, x, precision=hi)  # [N, heads, C]
-        agg = jnp.einsum("njc,cjd->njd", pooled, wv.reshape(c, heads, d), precision=hi)
-        agg = agg + jnp.sum(weights, axis=1)[..., None] * bv.reshape(heads, d)
-        return agg.reshape(n, self.hidden)
+        agg = jnp.concatenate(
+            [jnp.dot(pooled[:, i], wv[:, j], precision=hi) for i, j in enumerate(cols)], axis=-1
+        )
+        return agg + (jnp.sum(weights, axis=1)[..., None] * bv.reshape(heads, d)).reshape(n, -1)
 
     def update_edge(
         self, edge: chex.Array, z: chex.Array, src_part: chex.Array, pose: chex.Array
