@@ -371,7 +371,9 @@ class RelationBlock(nn.Module):
         destination instead of per slot; -> agg [N, H].
 
         Both projections are linear, so q . (W_k x + b_k) = (W_k^T q) . x + q . b_k and
-        sum_k w_k (W_v x_k + b_v) = W_v (sum_k w_k x_k) + b_v sum_k w_k: the key and value
+        sum_k w_k (W_v x_k + b_v) = W_v (sum_k w_k x_k) + b_v sum_k w_k; q . b_k is the same
+        for every slot of a destination and head, so the softmax drops it (the key bias
+        gets no gradient, as in the per-slot form, where it sums to zero). The key and value
         of every slot ([N, K, H] each, with their products and gradients) are never formed,
         and the projections cost N instead of N*K rows (``benchmarks/NOTES.md``, attempt
         23). The products with x are batched over destinations, contracting C or K; the
@@ -382,13 +384,12 @@ class RelationBlock(nn.Module):
         heads = self.num_heads
         d = self.hidden // heads
         hi = jax.lax.Precision.HIGHEST
-        (wk, bk), (wv, bv) = key, value
+        (wk, _), (wv, bv) = key, value
         cols = [slice(j * d, (j + 1) * d) for j in range(heads)]
         q_in = jnp.stack([jnp.dot(q[:, j], wk[:, j].T, precision=hi) for j in cols], axis=1)
-        q_bias = jnp.sum((q * bk).reshape(n, heads, d), axis=-1)
         # Padded slots may hold anything: drop them before they meet a weight of 0.
         x = jnp.where(mask[:, :, None], x, 0.0)
-        scores = jnp.einsum("nkc,njc->nkj", x, q_in, precision=hi) + q_bias[:, None]
+        scores = jnp.einsum("nkc,njc->nkj", x, q_in, precision=hi)
         weights = masked_segment_softmax(scores / math.sqrt(d), mask)  # [N, K, heads]
         pooled = jnp.einsum("nkj,nkc->njc", weights, x, precision=hi)  # [N, heads, C]
         agg = jnp.concatenate(
