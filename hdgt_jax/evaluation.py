@@ -47,13 +47,25 @@ GENERIC_SELECTION: Mapping[str, str] = {
 }
 
 
-def target_rows(batch: Batch, pred: Prediction) -> dict[str, np.ndarray]:
+def focal_mask(
+    scene: np.ndarray, agent_id: np.ndarray, scene_meta: Sequence[Mapping]
+) -> np.ndarray:
+    """bool [N]: agent ``agent_id[i]`` is the ``focal_track_id`` of scene ``scene[i]``'s meta
+    (Argoverse 2, the track its single-agent benchmark scores); False without one."""
+    pairs = zip(np.asarray(scene).tolist(), np.asarray(agent_id).tolist(), strict=True)
+    return np.array([scene_meta[s].get("focal_track_id") == a for s, a in pairs], bool)
+
+
+def target_rows(
+    batch: Batch, pred: Prediction, scene_meta: Sequence[Mapping] | None = None
+) -> dict[str, np.ndarray]:
     """One row per real target of a host batch, in the dataset's global frame (the scene
     frame plus ``batch.scene_origin``): the ``benchmark_metrics`` input.
 
     Keys: scene (index in the split), agent_id, agent_type, is_ego, traj [N, K, F, 2],
     prob [N, K] (most likely first), gt [N, F, 2], gt_mask [N, F], gt_heading [N, F],
-    gt_vel [N, F, 2], cur_xy [N, 2], cur_heading [N], cur_vel [N, 2], length [N], width [N].
+    gt_vel [N, F, 2], cur_xy [N, 2], cur_heading [N], cur_vel [N, 2], length [N], width [N],
+    and with ``scene_meta`` (the split's, indexed by scene) is_focal [N] (``focal_mask``).
     """
     b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
     origin = np.asarray(batch.scene_origin[b], np.float64)  # [N, 2] scene -> global frame
@@ -62,7 +74,7 @@ def target_rows(batch: Batch, pred: Prediction) -> dict[str, np.ndarray]:
     hist = np.asarray(batch.agent_hist[b, a, -1], np.float64)  # current step, agent frame
     state = np.asarray(batch.agent_future_state[b, a], np.float64)  # [N, F, 3]
     th = ref[:, 2]
-    return {
+    rows = {
         "scene": np.asarray(batch.scene_index[b], np.int64),
         "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
         "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
@@ -79,6 +91,39 @@ def target_rows(batch: Batch, pred: Prediction) -> dict[str, np.ndarray]:
         "length": hist[:, 6],
         "width": hist[:, 7],
     }
+    if scene_meta is not None:
+        rows["is_focal"] = focal_mask(batch.scene_index[b], batch.agent_id[b, a], scene_meta)
+    return rows
+
+
+def scene_objects(
+    bench: Any, source: Any, cached: pipeline.CachedSplit, scenes: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Every object of the given cached scenes, read again from the dataset (``source``):
+    the graph keeps the agents that fit its padding, a benchmark such as Waymo's overlap
+    rate tests the predictions against all of them (``bench.scene_objects`` per scene).
+
+    ``scenes``: int [N] indices into ``cached``; the source index of each skips the scenes
+    that failed to build (``cached.failed``), and the scene ids must agree.
+    """
+    failed = {int(f["index"]) for f in cached.failed}
+    if len(source) != len(cached) + len(failed):
+        raise ValueError(
+            f"cache {cached.directory}: {len(cached)} scenes + {len(failed)} failed, but the "
+            f"dataset has {len(source)}; delete the cache to rebuild it"
+        )
+    order = [i for i in range(len(source)) if i not in failed]
+    read = getattr(source, "agents_only", source.__getitem__)  # skips the map where it can
+    parts = []
+    for s in np.unique(np.asarray(scenes)).tolist():
+        scene = read(order[s])
+        if str(scene.scene_id) != cached.scene_ids[s]:
+            raise ValueError(
+                f"cache {cached.directory}: scene {s} is {cached.scene_ids[s]!r}, the dataset "
+                f"has {scene.scene_id!r} there; delete the cache to rebuild it"
+            )
+        parts.append(bench.scene_objects(scene, s))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def benchmark_module(dataset: str) -> Any | None:
@@ -103,28 +148,63 @@ def format_benchmark(dataset: str, result: Mapping[str, Any], headline: Sequence
     lines = [f"{dataset} benchmark metrics"]
     for k in order:
         v = scalars[k]
-        lines.append(f"  {k:<24}{v:>12d}" if isinstance(v, int) else f"  {k:<24}{v:>12.4f}")
+        if v is None:  # nothing counted: no value
+            lines.append(f"  {k:<24}{'n/a':>12}")
+        else:
+            lines.append(f"  {k:<24}{v:>12d}" if isinstance(v, int) else f"  {k:<24}{v:>12.4f}")
     return "\n".join(lines)
 
 
 def write_submission(
-    dataset: str, out: str, rows: Mapping[str, np.ndarray], scene_meta: Sequence[Mapping]
+    dataset: str,
+    out: str,
+    rows: Mapping[str, np.ndarray],
+    scene_meta: Sequence[Mapping],
+    *,
+    header: Mapping[str, Any] | None = None,
+    num_parameters: int | None = None,
+    failed: Sequence[Mapping] = (),
+    source: Any = None,
 ) -> list[str]:
     """Writes the benchmark's submission file(s) from the target rows of a whole split.
 
     ``rows``: ``scene`` (index into ``scene_meta``), ``agent_id``, ``is_ego``, ``traj``
-    [N, K, F, 2], ``prob`` [N, K] (most likely first). INTERACTION: ``out`` is a directory
-    that gets ``single_agent/<Scenario>_sub.csv`` and ``multi_agent/<Scenario>_sub.csv``;
-    Argoverse 2: ``out`` is the submission ``.parquet`` file.
+    [N, K, F, 2], ``prob`` [N, K] (most likely first), ``cur_xy`` [N, 2] and
+    ``cur_heading`` [N]. INTERACTION: ``out`` is a directory that gets
+    ``single_agent/<Scenario>_sub.csv`` and ``multi_agent/<Scenario>_sub.csv``, whose yaws
+    are the collision metrics' own (``benchmark_metrics.interaction.motion_heading``);
+    Argoverse 2: ``out`` is the submission ``.parquet`` file, one track per scenario: its
+    focal track (the single-agent benchmark scores it alone; av2 reads one probability
+    vector per scenario).
+
+    Waymo: ``out`` is the ``.tar.gz`` of ``MotionChallengeSubmission`` shards with ``header``
+    (``waymo_submission.HEADER_FLAGS`` fields) and ``num_parameters``; the tracks and scenes
+    it lacks (``failed``: ``CachedSplit.failed``, named through ``source``) go to a report
+    next to it (``waymo_submission.write``).
 
     Returns:
       The paths written.
     """
+    if dataset == "waymo":
+        from hdgt_jax.data import waymo_submission
+
+        paths, _ = waymo_submission.write(
+            out,
+            rows,
+            scene_meta,
+            header or {},
+            num_parameters=num_parameters,
+            failed=failed,
+            source=source,
+        )
+        return paths
     if dataset == "interaction":
+        from hdgt_jax.benchmark_metrics import interaction as interaction_metrics
         from hdgt_jax.data import interaction
 
         metas = [scene_meta[i] for i in rows["scene"]]
         future = slice(interaction.NUM_HISTORY, None)
+        traj = np.asarray(rows["traj"], np.float64)[:, : interaction.MAX_MODES]
         sub = {
             "scenario": np.asarray([m["scenario"] for m in metas], str),
             "case_id": np.asarray([m["case_id"] for m in metas], np.int64),
@@ -132,7 +212,10 @@ def write_submission(
             "frame_ids": np.asarray([m["frame_ids"][future] for m in metas], np.int64),
             "timestamps_ms": np.asarray([m["timestamps_ms"][future] for m in metas], np.int64),
             "interesting_agent": np.asarray(rows["is_ego"], bool),
-            "trajectories": np.asarray(rows["traj"])[:, : interaction.MAX_MODES],
+            "trajectories": traj,
+            "yaws": interaction_metrics.motion_heading(
+                traj, np.asarray(rows["cur_xy"]), np.asarray(rows["cur_heading"])
+            ),
         }
         return [
             *interaction.write_submission(
@@ -143,6 +226,8 @@ def write_submission(
     if dataset == "argoverse2":
         from hdgt_jax.data import argoverse2
 
+        focal = focal_mask(rows["scene"], rows["agent_id"], scene_meta)
+        rows = {k: np.asarray(v)[focal] for k, v in rows.items()}
         metas = [scene_meta[i] for i in rows["scene"]]
         argoverse2.write_submission(
             out,
@@ -162,7 +247,7 @@ def write_submission(
         return [out]
     raise ValueError(
         f"--submission: no submission format for dataset {dataset!r} "
-        "(INTERACTION and Argoverse 2 have one)"
+        "(INTERACTION, Argoverse 2 and Waymo have one)"
     )
 
 
@@ -244,6 +329,7 @@ def evaluate(
     submission: str = "",
     progress: bool = True,
     baseline: str = "",
+    submission_header: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluates a checkpoint of the run in ``workdir`` on ``split``, or a baseline.
 
@@ -253,7 +339,9 @@ def evaluate(
     per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
     selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
     global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
-    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet).
+    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet,
+    Waymo: a ``.tar.gz`` with ``submission_header``, checked before any work, and the
+    model's parameter count, plus a report of what it lacks).
 
     ``baseline`` (``BASELINES``) scores a baseline on the same split, cache and targets
     instead, into ``<split>_baseline_<name>.json`` / ``.npz`` with the same keys plus
@@ -265,6 +353,10 @@ def evaluate(
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
+    if submission and config.data.dataset == "waymo":
+        from hdgt_jax.data import waymo_submission
+
+        waymo_submission.check_request(submission, submission_header)
     if baseline and baseline not in BASELINES:
         raise ValueError(f"--baseline={baseline!r} is not a baseline; choose one of {BASELINES}")
     run_config.validate_config(config)  # before the cache is written
@@ -307,11 +399,15 @@ def evaluate(
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
         host, pred = next(host_batches), gather(predict(params, batch))
         rows.append(scene_rows(host, pred, cached.scene_ids))
-        target = target_rows(host, pred) if bench or submission else {}
+        target = target_rows(host, pred, cached.scene_meta) if bench or submission else {}
         if bench:
-            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs))
+            extra = {}
+            if hasattr(bench, "scene_objects") and len(target["scene"]):  # Waymo's overlaps
+                extra["objects"] = scene_objects(bench, source, cached, target["scene"])
+            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs, **extra))
         if submission:
-            targets.append({k: target[k] for k in ("scene", "agent_id", "is_ego", "traj", "prob")})
+            keep = ("scene", "agent_id", "is_ego", "traj", "prob", "cur_xy", "cur_heading")
+            targets.append({k: target[k] for k in keep})
     result = finalize(accumulated)
     out = {
         **result["overall"],
@@ -349,16 +445,25 @@ def evaluate(
         if submission:
             merged = {k: np.concatenate([t[k] for t in targets]) for k in targets[0]}
             for path in write_submission(
-                config.data.dataset, submission, merged, cached.scene_meta
+                config.data.dataset,
+                submission,
+                merged,
+                cached.scene_meta,
+                header=submission_header,
+                num_parameters=sum(int(np.size(x)) for x in jax.tree.leaves(params)),
+                failed=cached.failed,
+                source=source,
             ):
                 print(f"wrote submission {path}")
     return out
 
 
 def _floats(tree: Any) -> Any:
-    """Benchmark results as plain python numbers (nested dicts kept)."""
+    """Benchmark results as plain python numbers (nested dicts and None kept)."""
     if isinstance(tree, Mapping):
         return {k: _floats(v) for k, v in tree.items()}
+    if tree is None:
+        return None
     if isinstance(tree, int | np.integer):
         return int(tree)
     return float(tree)

@@ -444,12 +444,13 @@ def test_missing_parquet_names_the_directory(tmp_path):
 
 
 def _rows(n=2, k=3, seed=0) -> av2.SubmissionRows:
+    """Two tracks of one scenario as joint worlds: one probability vector, shared."""
     rng = np.random.default_rng(seed)
     return av2.SubmissionRows(
         scenario_ids=np.array([SID, SID])[:n],
         track_names=np.array(["138951", "AV"])[:n],
         trajectories=rng.normal(size=(n, k, 60, 2)) * 10,
-        probabilities=rng.uniform(0.1, 1.0, size=(n, k)),
+        probabilities=np.tile(rng.uniform(0.1, 1.0, size=k), (n, 1)),
     )
 
 
@@ -489,6 +490,7 @@ def test_submission_round_trip(tmp_path):
         ({"track_names": np.array(["1"])}, "track_names must have shape"),
         ({"probabilities": np.array([[1.0, -0.5, 0.5], [1, 1, 1]])}, ">= 0"),
         ({"track_names": np.array(["AV", "AV"])}, "more than once"),
+        ({"probabilities": np.array([[1, 2, 3], [3, 2, 1]])}, "one probability vector per"),
     ],
 )
 def test_bad_submission_rows_raise(tmp_path, change, message):
@@ -497,3 +499,49 @@ def test_bad_submission_rows_raise(tmp_path, change, message):
         av2.write_submission(path, dataclasses.replace(_rows(), **change))
     assert path in str(err.value)
     assert not (tmp_path / "sub.parquet").exists()
+
+
+def _av2_reader_probabilities(path) -> dict[str, tuple[set[str], list[float]]]:
+    """What av2's ``ChallengeSubmission.from_parquet`` reads back: rows sorted by descending
+    probability, grouped by scenario, then by track; the probability vector of a scenario
+    is the one of the last track group (DATA_FORMATS.md §3.4)."""
+    table = pq.read_table(path).to_pydict()
+    out: dict[str, tuple[set[str], list[float]]] = {}
+    order = sorted(range(len(table["probability"])), key=lambda i: -table["probability"][i])
+    for sid in sorted(set(table["scenario_id"])):
+        rows = [i for i in order if table["scenario_id"][i] == sid]
+        tracks = sorted({table["track_id"][i] for i in rows})
+        last = [table["probability"][i] for i in rows if table["track_id"][i] == tracks[-1]]
+        out[sid] = (set(tracks), last)
+    return out
+
+
+def test_benchmark_and_submission_take_the_focal_track_only(tmp_path):
+    """The fixture has a focal and a scored target: the leaderboard metrics count 1 target
+    and the submission holds one track, the focal one, read back with its own
+    probabilities (not the scored track's)."""
+    from hdgt_jax import evaluation
+    from hdgt_jax.benchmark_metrics import argoverse2 as av2_metrics
+    from hdgt_jax.types import Prediction, collate
+
+    scene = av2.read_scenario(str(PARQUET), str(MAP_JSON))
+    batch = collate([build_graph(scene, CFG)])
+    targets = np.asarray(batch.agent_is_target)
+    a, k = targets.shape[1], 6
+    prob = np.zeros((1, a, k))
+    prob[0, :] = [0.3, 0.25, 0.2, 0.1, 0.1, 0.05]
+    prob[0, np.asarray(batch.agent_id[0]) == FOCAL_ID] = [0.5, 0.2, 0.1, 0.1, 0.05, 0.05]
+    traj = np.zeros((1, a, k, 60, 2))
+    pred = Prediction(trajectories=traj, probabilities=prob, target_mask=targets)
+    rows = evaluation.target_rows(batch, pred, [scene.meta])
+    assert len(rows["agent_id"]) == 2 and rows["is_focal"].tolist().count(True) == 1
+    res = av2_metrics.finalize(av2_metrics.accumulate(rows))
+    assert res["num_targets"] == 1 and res["scored_tracks/num_targets"] == 2
+
+    path = tmp_path / "sub.parquet"
+    evaluation.write_submission("argoverse2", str(path), rows, [scene.meta])
+    table = pq.read_table(path).to_pydict()
+    assert set(table["track_id"]) == {str(FOCAL_ID)} and len(table["track_id"]) == k
+    tracks, probabilities = _av2_reader_probabilities(path)[SID]
+    assert tracks == {str(FOCAL_ID)}
+    np.testing.assert_allclose(probabilities, [0.5, 0.2, 0.1, 0.1, 0.05, 0.05])

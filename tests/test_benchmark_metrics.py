@@ -3,6 +3,8 @@ tables and hand cases, and merge across batches exactly like one big batch."""
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 
 import numpy as np
@@ -30,10 +32,11 @@ def random_rows(seed: int, n: int = 14, k: int = 6, f: int = 30, scenes: int = 4
     gt_mask[0, -1] = False  # final label missing
     gt_mask[min(1, n - 1), :-1] = False  # only the final label
     scene = np.sort(rng.integers(0, scenes, n))
-    is_ego = np.zeros(n, bool)
+    is_ego, is_focal = np.zeros(n, bool), np.zeros(n, bool)
     for s in np.unique(scene):
         if rng.random() < 0.8:
             is_ego[np.flatnonzero(scene == s)[0]] = True
+        is_focal[np.flatnonzero(scene == s)[-1]] = True  # AV2: one focal track per scene
     return {
         "scene": scene,
         "agent_type": rng.integers(0, 4, n),
@@ -49,6 +52,7 @@ def random_rows(seed: int, n: int = 14, k: int = 6, f: int = 30, scenes: int = 4
         "length": rng.choice([3.0, 4.5, 9.0], n) + rng.uniform(0, 0.9, n),
         "width": rng.uniform(1.5, 2.5, n),
         "is_ego": is_ego,
+        "is_focal": is_focal,
     }
 
 
@@ -64,6 +68,8 @@ def assert_tree_close(a, b, path="acc"):
             assert_tree_close(a[key], b[key], f"{path}[{key!r}]")
     elif isinstance(a, np.ndarray):
         np.testing.assert_allclose(a, b, err_msg=path)
+    elif a is None or b is None:
+        assert a is b, path
     else:
         assert a == pytest.approx(b, rel=1e-9, abs=1e-12, nan_ok=True), path
 
@@ -115,7 +121,9 @@ def ref_miss(pred, gt, yaw, speed):
     return abs(lat) > 1.0 or abs(lon) > thr
 
 
-def interaction_reference(rows: dict, min_step: float = 0.05) -> dict:
+def interaction_reference(rows: dict, min_step: float = 0.05, yaws=None) -> dict:
+    """The challenge's metrics by plain loops; ``yaws`` [N, K, F]: the predicted yaws as a
+    submission file gives them (default: ``ref_headings`` of the trajectories)."""
     n, k, f, _ = rows["traj"].shape
     per = {m: [] for m in ("minADE", "minFDE", "MR")}
     ade, fde, miss = {}, {}, {}
@@ -136,7 +144,10 @@ def interaction_reference(rows: dict, min_step: float = 0.05) -> dict:
 
     def centres(i, m):  # per step, of agent i's mode m
         path = rows["traj"][i, m]
-        hs = ref_headings(path, rows["cur_xy"][i], rows["cur_heading"][i], min_step)
+        if yaws is None:
+            hs = ref_headings(path, rows["cur_xy"][i], rows["cur_heading"][i], min_step)
+        else:
+            hs = yaws[i, m]
         return [ref_centres(*path[t], hs[t], rows["length"][i], rows["width"][i]) for t in range(f)]
 
     for s in np.unique(rows["scene"]):
@@ -159,7 +170,7 @@ def interaction_reference(rows: dict, min_step: float = 0.05) -> dict:
             )
             for m in range(k)
         ]
-        joint["CrossCollisionRate"].append(sum(collided) / k)
+        joint["CrossCollisionRate"].append(sum(collided) / 6)  # "collision_num / 6"
         free = [r for r, c in zip(rates, collided, strict=True) if not c]
         joint["ConsistentMinJointMR"].append(min(free) if free else 1.0)
         egos = [i for i in ade if rows["scene"][i] == s and rows["is_ego"][i]]
@@ -178,10 +189,11 @@ def interaction_reference(rows: dict, min_step: float = 0.05) -> dict:
                 for m in range(k)
             ]
             joint["EgoCollisionRate"].append(float(all(hit)))
-    out = {m: float(np.mean(v)) if v else math.nan for m, v in {**per, **joint}.items()}
+    out = {m: float(np.mean(v)) if v else None for m, v in {**per, **joint}.items()}
     out["num_targets"] = len(ade)
     out["num_skipped"] = n - len(ade)
     out["num_scenes"] = len(joint["minJointADE"])
+    out["num_ego_scenes"] = len(joint["EgoCollisionRate"])
     return out
 
 
@@ -276,15 +288,16 @@ def test_motion_heading_is_held_when_not_moving():
 
 
 def test_interaction_cross_collision_hand_case():
-    """Two cars, 2 joint modes: side by side 2 m apart in mode 0, 5 m apart in mode 1."""
+    """Two cars, 3 joint modes: side by side 2 m apart in mode 0, 5 m apart in modes 1, 2.
+    The challenge divides the collisions by 6, not by the model's 3 modes."""
     f = 5
-    rows = random_rows(0, n=3, k=2, f=f, scenes=1)
+    rows = random_rows(0, n=3, k=3, f=f, scenes=1)
     xs = np.arange(1, f + 1) * 1.0
     rows["cur_xy"] = np.array([[0.0, 0.0], [0.0, 2.0], [50.0, 50.0]])
     rows["cur_heading"][:] = 0.0
     rows["traj"][0, :] = np.stack([xs, np.zeros(f)], -1)
     rows["traj"][1, 0] = np.stack([xs, np.full(f, 2.0)], -1)
-    rows["traj"][1, 1] = np.stack([xs, np.full(f, 5.0)], -1)
+    rows["traj"][1, 1:] = np.stack([xs, np.full(f, 5.0)], -1)
     rows["traj"][2] = rows["traj"][0] + 50.0  # the interesting agent, far away
     rows["length"][:], rows["width"][:] = 4.5, 2.0
     rows["is_ego"] = np.array([False, False, True])
@@ -292,11 +305,64 @@ def test_interaction_cross_collision_hand_case():
     rows["gt_mask"][:] = True
     rows["gt_heading"][:] = 0.0
     res = interaction.finalize(interaction.accumulate(rows))
-    assert res["CrossCollisionRate"] == 0.5
+    assert res["CrossCollisionRate"] == pytest.approx(1 / 6)  # 1 collision in 3 modes
     assert res["EgoCollisionRate"] == 0.0
     assert res["minJointFDE"] == 0.0
     assert res["ConsistentMinJointMR"] == 0.0  # the collision-free mode 1 is exact
     assert res["num_scenes"] == 1 and res["num_targets"] == 3
+    assert res["num_ego_scenes"] == 1
+
+
+def _parked_pair_rows() -> dict:
+    """Two cars parked side by side 2.2 m apart, facing north, every mode standing still (the
+    exact future); the interesting agent drives by far away. Facing north they are clear of
+    each other (2.2 m > (2 + 2) / sqrt(3.8) between the circle rows); turned to 0 rad they
+    would overlap."""
+    k, f = 6, 30
+    rows = random_rows(0, n=3, k=k, f=f, scenes=1)
+    rows["cur_xy"] = np.array([[100.0, 50.0], [102.2, 50.0], [200.0, 50.0]])
+    rows["cur_heading"] = np.array([np.pi / 2, np.pi / 2, 0.0])
+    rows["traj"] = np.broadcast_to(rows["cur_xy"][:, None, None], (3, k, f, 2)).copy()
+    rows["traj"][2] += np.stack([np.arange(1, f + 1) * 1.0, np.zeros(f)], -1)  # drives east
+    rows["gt"] = rows["traj"][:, 0].copy()
+    rows["gt_mask"][:] = True
+    rows["gt_heading"] = np.repeat(rows["cur_heading"][:, None], f, 1)
+    rows["gt_vel"][:] = 0.0
+    rows["length"][:], rows["width"][:] = 4.5, 2.0
+    rows["is_ego"] = np.array([False, False, True])
+    return rows
+
+
+def _read_multi_agent_csv(path, track_ids, k) -> tuple[np.ndarray, np.ndarray]:
+    """(traj [N, K, 30, 2], yaw [N, K, 30]) of ``track_ids`` from a multi-agent file."""
+    with open(path, newline="") as f:
+        read = list(csv.DictReader(f))
+    out = np.zeros((len(track_ids), k, 30, 3))
+    for r in read:
+        i, t = track_ids.index(int(r["track_id"])), int(r["frame_id"]) - 11
+        for m in range(k):
+            out[i, m, t] = [float(r[f"{c}{m + 1}"]) for c in ("x", "y", "psi_rad")]
+    return out[..., :2], out[..., 2]
+
+
+def test_interaction_submission_scores_what_the_local_metrics_score(tmp_path):
+    """The written multi-agent file, scored as the challenge does (its own psi_rad), gives
+    the local collision metrics: parked cars keep their heading in both."""
+    from hdgt_jax import evaluation
+
+    rows = _parked_pair_rows()
+    ids, frames = [4, 9, 1], np.arange(1, 41)
+    meta = {"scenario": "DR_T", "case_id": 3, "frame_ids": frames, "timestamps_ms": frames * 100}
+    sub = {**rows, "scene": np.zeros(3, int), "agent_id": np.array(ids)}
+    evaluation.write_submission("interaction", str(tmp_path), sub, [meta])
+    traj, yaw = _read_multi_agent_csv(tmp_path / "multi_agent" / "DR_T_sub.csv", ids, 6)
+    np.testing.assert_allclose(traj, rows["traj"], atol=1e-4)
+    local = interaction.finalize(interaction.accumulate(rows))
+    from_file = interaction_reference({**rows, "traj": traj}, yaws=yaw)
+    for m in ("CrossCollisionRate", "ConsistentMinJointMR", "minJointMR"):
+        assert local[m] == pytest.approx(from_file[m], abs=1e-9), m
+    assert local["CrossCollisionRate"] == 0.0 and local["ConsistentMinJointMR"] == 0.0
+    np.testing.assert_allclose(yaw[:2], np.pi / 2, atol=1e-4)  # not 0 rad: standing still
 
 
 # ---------------------------------------------------------------------- Waymo reference
@@ -346,7 +412,7 @@ def waymo_reference(rows: dict) -> dict:
         res = {}
         for m, lat_t, lon_t in zip((5, 9, 15), (1.0, 1.8, 3.0), (2.0, 3.6, 6.0), strict=True):
             h = f"{(m + 1) // 2}s"
-            ades, fdes, misses, buckets = [], [], [], {}
+            ades, fdes, misses, buckets, soft = [], [], [], {}, {}
             for i in range(n):
                 if rows["agent_type"][i] != code:
                     continue
@@ -390,26 +456,33 @@ def waymo_reference(rows: dict) -> dict:
                     )
                 )
                 samples, num_gt = buckets.get(b, ([], 0))
+                kept, _ = soft.get(b, ([], 0))
                 found = False
                 for j, w in zip(order, within, strict=True):
                     samples.append((rows["prob"][i, j], w and not found))
+                    if not (w and found):  # soft mAP: a later match is left out
+                        kept.append((rows["prob"][i, j], w))
                     found = found or w
                 buckets[b] = (samples, num_gt + 1)
-            res[f"minADE_{h}"] = np.mean(ades) if ades else math.nan
-            res[f"minFDE_{h}"] = np.mean(fdes) if fdes else math.nan
-            res[f"MR_{h}"] = np.mean(misses) if misses else math.nan
+                soft[b] = (kept, num_gt + 1)
+            res[f"minADE_{h}"] = np.mean(ades) if ades else None
+            res[f"minFDE_{h}"] = np.mean(fdes) if fdes else None
+            res[f"MR_{h}"] = np.mean(misses) if misses else None
+            res[f"overlap_rate_{h}"] = None  # no objects given
             aps = [ref_ap(s, c) for s, c in buckets.values()]
-            res[f"mAP_{h}"] = np.mean(aps) if aps else math.nan
+            res[f"mAP_{h}"] = np.mean(aps) if aps else None
+            aps = [ref_ap(s, c) for s, c in soft.values()]
+            res[f"soft_mAP_{h}"] = np.mean(aps) if aps else None
         for metric in waymo.METRICS:
             vals = [res[f"{metric}_{h}"] for h in ("3s", "5s", "8s")]
-            vals = [v for v in vals if not math.isnan(v)]
-            res[metric] = np.mean(vals) if vals else math.nan
+            vals = [v for v in vals if v is not None]
+            res[metric] = np.mean(vals) if vals else None
         res["num_targets"] = int(np.sum(rows["agent_type"] == code))
         out[g] = res
     for key in out["vehicle"]:
         if key != "num_targets":
-            vals = [out[g][key] for g in waymo.TYPE_GROUPS if not math.isnan(out[g][key])]
-            out[key] = np.mean(vals) if vals else math.nan
+            vals = [out[g][key] for g in waymo.TYPE_GROUPS if out[g][key] is not None]
+            out[key] = np.mean(vals) if vals else None
     out["num_targets"] = sum(out[g]["num_targets"] for g in waymo.TYPE_GROUPS)
     return out
 
@@ -431,9 +504,12 @@ def test_waymo_matches_reference(seed):
     rows = waymo_rows(seed)
     got = waymo.finalize(waymo.accumulate(rows))
     want = waymo_reference(rows)
-    assert set(got) == set(want)
-    for key, value in want.items():
-        assert got[key] == pytest.approx(value, nan_ok=True), key
+    assert set(got) - {"count"} == set(want)
+    for g in waymo.TYPE_GROUPS:
+        assert got[g].pop("count")["minFDE_8s"] == sum(
+            rows["gt_mask"][:, 79] & (rows["agent_type"] == waymo.TYPE_GROUPS[g])
+        )
+    assert_tree_close({k: got[k] for k in want}, want)
 
 
 def test_waymo_reference_is_not_trivial():
@@ -496,7 +572,8 @@ def test_waymo_map_hand_case():
     res = waymo.finalize(acc)
     assert res["vehicle"]["mAP_3s"] == pytest.approx(0.5)
     assert res["vehicle"]["MR_3s"] == pytest.approx(1 / 3)
-    assert math.isnan(res["pedestrian"]["mAP_3s"])
+    assert res["vehicle"]["soft_mAP_3s"] == pytest.approx(0.5)  # the skipped 0.1 ranks last
+    assert res["pedestrian"]["mAP_3s"] is None
 
 
 def test_average_precision_ties_put_false_positives_first():
@@ -561,10 +638,10 @@ def test_waymo_rejects_short_futures():
 # ------------------------------------------------------------------- Argoverse 2 reference
 
 
-def av2_reference(rows: dict) -> dict:
+def av2_reference(rows: dict, prefix: str = "", focal_only: bool = True) -> dict:
     out = {}
-    n = len(rows["traj"])
-    valid = [i for i in range(n) if rows["gt_mask"][i, -1]]
+    chosen = [i for i in range(len(rows["traj"])) if rows["is_focal"][i] or not focal_only]
+    valid = [i for i in chosen if rows["gt_mask"][i, -1]]
     for k in (6, 1):
         vals = {m: [] for m in argoverse2.METRICS}
         for i in valid:
@@ -581,21 +658,42 @@ def av2_reference(rows: dict) -> dict:
             vals["minFDE"].append(fdes[best])
             vals["MR"].append(float(fdes[best] > 2.0))
             vals["brier_minFDE"].append(fdes[best] + (1 - p) ** 2)
-        out.update({f"{m}_{k}": float(np.mean(v)) for m, v in vals.items()})
-    out["num_targets"] = len(valid)
-    out["num_skipped"] = n - len(valid)
+        out.update({f"{prefix}{m}_{k}": float(np.mean(v)) if v else None for m, v in vals.items()})
+    out[prefix + "num_targets"] = len(valid)
+    out[prefix + "num_skipped"] = len(chosen) - len(valid)
     return out
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_argoverse2_matches_reference(seed):
-    rows = random_rows(seed, f=60)
+    rows = random_rows(seed, n=40, f=60, scenes=12)
     rows["traj"] = rows["traj"] + np.random.default_rng(seed).normal(0, 1.0, rows["traj"].shape)
     got = argoverse2.finalize(argoverse2.accumulate(rows))
-    want = av2_reference(rows)
+    want = av2_reference(rows)  # the leaderboard's: focal tracks only
+    want.update(av2_reference(rows, prefix="scored_tracks/", focal_only=False))
     assert got == pytest.approx(want)
-    assert 0 < want["MR_6"] < want["MR_1"] < 1
-    assert got["num_skipped"] == 1
+    assert 0 < want["MR_6"] <= want["MR_1"] < 1
+    assert got["num_targets"] + got["num_skipped"] == len(np.unique(rows["scene"]))
+    assert got["scored_tracks/num_targets"] + got["scored_tracks/num_skipped"] == 40
+
+
+def test_argoverse2_scores_the_focal_track_only():
+    """A scenario with a focal and a scored track: 1 target, not 2; the scored track's
+    (perfect) forecast does not move the leaderboard's numbers."""
+    f = 60
+    rows = random_rows(0, n=2, k=6, f=f, scenes=1)
+    rows["gt_mask"][:] = True
+    rows["is_focal"] = np.array([False, True])
+    rows["traj"][0] = rows["gt"][0]  # the scored track: exact
+    rows["traj"][1] = rows["gt"][1] + np.array([3.0, 0.0])  # the focal track: 3 m off
+    res = argoverse2.finalize(argoverse2.accumulate(rows))
+    assert res["num_targets"] == 1 and res["scored_tracks/num_targets"] == 2
+    assert res["minFDE_6"] == pytest.approx(3.0) and res["MR_6"] == 1.0
+    assert res["scored_tracks/minFDE_6"] == pytest.approx(1.5)
+    with pytest.raises(KeyError, match="is_focal"):
+        argoverse2.accumulate({k: v for k, v in rows.items() if k != "is_focal"})
+    none = argoverse2.finalize(argoverse2.accumulate({**rows, "is_focal": np.zeros(2, bool)}))
+    assert none["num_targets"] == 0 and none["minADE_6"] is None
 
 
 def test_argoverse2_minade_follows_the_min_fde_mode():
@@ -642,15 +740,28 @@ def test_merge_of_batches_equals_one_batch(name):
 
 
 @pytest.mark.parametrize("name", sorted(METRIC_SETS))
-def test_empty_accumulator_is_nan(name):
+def test_empty_accumulator_is_none(name):
     module = METRIC_SETS[name]
     res = module.finalize(module.zeros())
     assert res["num_targets"] == 0
     for key in module.HEADLINE:
-        assert math.isnan(res[key]), key
+        assert res[key] is None, key
     suffix = "_6" if name == "argoverse2" else ""
     for metric in module.SELECTION:
         assert metric + suffix in res, metric
+
+
+@pytest.mark.parametrize("name", ["argoverse2", "interaction"])
+def test_values_over_nothing_print_as_na_and_save_as_null(name):
+    from hdgt_jax import evaluation
+
+    module = METRIC_SETS[name]
+    res = evaluation._floats(module.finalize(module.zeros()))
+    lines = evaluation.format_benchmark(name, res, module.HEADLINE).splitlines()
+    assert lines[1].split() == [module.HEADLINE[0], "n/a"]
+    assert "  num_targets" in "\n".join(lines)
+    saved = json.loads(json.dumps(evaluation.json_safe(res), allow_nan=False))
+    assert saved[module.HEADLINE[0]] is None and saved["num_targets"] == 0
 
 
 def test_shape_errors_are_clear():

@@ -243,10 +243,14 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     headline = importlib.import_module(f"hdgt_jax.benchmark_metrics.{dataset}").HEADLINE
     for key in headline:
         assert np.isfinite(bench["metrics"][key]), key
+    if dataset == "waymo":  # overlaps with every object of the scenario, soft mAP
+        for key in ("overlap_rate_3s", "soft_mAP_8s"):
+            assert bench["metrics"]["vehicle"][key] is not None, key
+        assert bench["metrics"]["count"]["overlap_rate_3s"] == VAL_TARGETS[dataset]
     saved = json.loads((workdir / "eval" / "val_latest.json").read_text())
     assert saved["benchmark"]["selection"] == bench["selection"]
     if dataset == "waymo":
-        return  # Waymo has no submission file format of ours
+        return  # the Waymo submission: tests/test_waymo_submission.py
     sub = tmp_path / ("sub.parquet" if dataset == "argoverse2" else "sub")
     test = evaluation.evaluate(
         config, str(workdir), split="test", submission=str(sub), progress=False
@@ -254,9 +258,10 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     assert test["num_targets"] == 0  # no future labels in the test split
     if dataset == "argoverse2":
         table = pq.read_table(sub).to_pydict()
-        assert set(table["track_id"]) == {"138951", "139344"}
-        assert len(table["track_id"]) == 2 * 6
-        for track in ("138951", "139344"):
+        # The focal track only (the scored track 139344 is a training target, not scored).
+        assert set(table["track_id"]) == {"138951"}
+        assert len(table["track_id"]) == 6
+        for track in ("138951",):
             p = [
                 q
                 for q, t in zip(table["probability"], table["track_id"], strict=False)

@@ -495,6 +495,8 @@ def _submission_rows(num_modes: int = 6):
     traj[2, :, :, :] = np.stack([10.0 * t, 10.0 * t], -1)  # north-east ...
     traj[2, :, 10:, :] = traj[2, :, 9:10, :]  # ... and stops after 1 s
     frames = np.tile(np.arange(11, 41), (3, 1))
+    # Yaws are the caller's (evaluation passes the collision metrics' own): any values.
+    yaws = 0.01 * np.arange(30) + np.arange(num_modes)[:, None] + np.arange(3)[:, None, None]
     return {
         "scenario": np.array(["DR_A", "DR_A", "DR_B"]),
         "case_id": np.array([2, 1, 1]),
@@ -503,6 +505,7 @@ def _submission_rows(num_modes: int = 6):
         "timestamps_ms": 100 * frames,
         "interesting_agent": np.array([False, True, False]),
         "trajectories": traj,
+        "yaws": yaws,
     }
 
 
@@ -536,18 +539,20 @@ def test_write_submission_multi_agent(tmp_path):
     ]  # fmt: skip
     assert {r["interesting_agent"] for r in read[:30]} == {"1"}  # track 7 of case 1
     assert {r["interesting_agent"] for r in read[30:]} == {"0"}
-    np.testing.assert_allclose([float(r["psi_rad1"]) for r in read[:30]], -np.pi / 2, atol=1e-4)
-    np.testing.assert_allclose([float(r["psi_rad2"]) for r in read[30:]], 0.0, atol=1e-4)
+    # psi_radK is the given yaw of mode K, row by row (track 7 is row 1, track 5 row 0).
+    for i, part in ((1, read[:30]), (0, read[30:])):
+        for m in (1, 2):
+            got = [float(r[f"psi_rad{m}"]) for r in part]
+            np.testing.assert_allclose(got, rows["yaws"][i, m - 1], atol=1e-4)
     np.testing.assert_allclose([float(r["y2"]) for r in read[:30]], -5.0 * np.arange(1, 31) * 0.1)
-    with open(paths[1], newline="") as f:
-        stops = list(csv.DictReader(f))
-    # Heading held while the trajectory stands still.
-    np.testing.assert_allclose([float(r["psi_rad1"]) for r in stops], np.pi / 4, atol=1e-4)
-    with pytest.raises(ValueError, match="interesting_agent"):
+    for missing in ("interesting_agent", "yaws"):
+        with pytest.raises(ValueError, match=missing):
+            interaction.write_submission(
+                str(tmp_path), {k: v for k, v in rows.items() if k != missing}, multi_agent=True
+            )
+    with pytest.raises(ValueError, match="yaws must have shape"):
         interaction.write_submission(
-            str(tmp_path),
-            {k: v for k, v in rows.items() if k != "interesting_agent"},
-            multi_agent=True,
+            str(tmp_path), {**rows, "yaws": rows["yaws"][:, :1]}, multi_agent=True
         )
     with pytest.raises(ValueError, match="trajectories must be"):
         interaction.write_submission(

@@ -122,3 +122,9 @@ def speed_ramp(
 ) -> np.ndarray:
     """``low`` below ``v_low``, ``high`` above ``v_high``, linear in between (float [...])."""
     return np.interp(speed, [v_low, v_high], [low, high])
+
+
+def leaf_value(leaf: Mapping[str, float | int]) -> float | None:
+    """sum / count of a ``mean_leaf``; None when nothing was counted (a missing value, not
+    a number: it stays out of every mean and is written as JSON null)."""
+    return leaf["sum"] / leaf["count"] if leaf["count"] > 0 else None

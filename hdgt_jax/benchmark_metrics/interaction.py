@@ -17,8 +17,9 @@ Per scene (a "case"), over its counted non-ego targets (``is_ego`` marks the int
 agent); a scene counts when it has at least one such target:
 * minJointADE / minJointFDE: per mode the mean over agents of ADE / FDE, min over modes.
 * minJointMR: per mode the fraction of agents that miss, min over modes.
-* CrossCollisionRate: fraction of modes in which any two predicted agents collide at any
-  step (mode k of one agent against mode k of the other: the modes are joint worlds).
+* CrossCollisionRate: modes in which any two predicted agents collide at any step (mode k
+  of one agent against mode k of the other: the modes are joint worlds), divided by
+  ``max_modes`` (the challenge's 6) whatever the model's K: 1 collision in 3 modes is 1/6.
 * EgoCollisionRate: 1 when in every mode the interesting agent's GT collides with some
   predicted agent; counted only in scenes whose interesting agent is fully observed.
 * ConsistentMinJointMR: minJointMR over the collision-free modes; 1 when all collide.
@@ -27,11 +28,16 @@ Collision model (``calculate_collision.py``): each agent is a row of circle cent
 its heading: l < 4 m -> 2 centres at +-(l - w)/2; 4 <= l < 8 -> those and the box centre;
 l >= 8 -> the centre, +-(l - w)/2 and +-(l - w)/4. Two agents collide at a step when some
 pair of their centres is closer than (w1 + w2) / sqrt(3.8). The challenge reads predicted
-yaws from the submission; HDGT predicts positions only, so the predicted heading is the
-direction of motion from the previous position (the current position for the first step),
-held from the last step that moved more than ``heading_min_step_m`` (from the current
-heading if none did yet), because the direction of a near-zero displacement is noise.
-Agents with a non-finite length or width never collide (their centres are NaN).
+yaws from the submission; HDGT predicts positions only, so ``motion_heading`` derives them:
+the direction of motion from the previous position (the current position for the first
+step), held from the last step that moved more than ``HEADING_MIN_STEP_M`` (the current
+heading if none did yet: a parked car keeps its own heading), because the direction of a
+near-zero displacement is noise. The submission writer (``evaluation.write_submission``)
+writes the same function's yaws, so the file scores what is scored here. Agents with a
+non-finite length or width never collide (their centres are NaN).
+
+``finalize``: a mean over nothing (no target, no scene) is None; ``num_targets`` counts
+the per-target values, ``num_scenes`` the joint ones, ``num_ego_scenes`` EgoCollisionRate.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from hdgt_jax.benchmark_metrics import _common
-from hdgt_jax.benchmark_metrics._common import leaf_mean, mean_leaf, mean_zero
+from hdgt_jax.benchmark_metrics._common import leaf_value, mean_leaf, mean_zero
 
 merge = _common.merge
 
@@ -71,7 +77,7 @@ SELECTION: dict[str, str] = {
     "minJointADE": "min over joint modes of the agent-mean ADE",
     "minJointFDE": "min over joint modes of the agent-mean FDE",
     "minJointMR": "min over joint modes of the fraction of agents that miss",
-    "CrossCollisionRate": "fraction of joint modes with a collision between predicted agents",
+    "CrossCollisionRate": "joint modes with a collision between predicted agents / 6",
     "EgoCollisionRate": "1 when every joint mode collides with the interesting agent's GT",
     "ConsistentMinJointMR": "min over collision-free joint modes of the miss fraction",
 }
@@ -89,6 +95,7 @@ REQUIRED: tuple[str, ...] = (
     "is_ego",
 )
 
+HEADING_MIN_STEP_M = 0.05  # m per step (0.5 m/s): a shorter step keeps the previous yaw
 _CIRCLE_DIVISOR = np.sqrt(3.8)  # calculate_collision.py: threshold (w1 + w2) / sqrt(3.8)
 
 
@@ -130,9 +137,13 @@ def mode_misses(
 
 
 def motion_heading(
-    traj: np.ndarray, cur_xy: np.ndarray, cur_heading: np.ndarray, min_step_m: float
+    traj: np.ndarray,
+    cur_xy: np.ndarray,
+    cur_heading: np.ndarray,
+    min_step_m: float = HEADING_MIN_STEP_M,
 ) -> np.ndarray:
-    """Heading of the direction of motion, held over near-stationary steps.
+    """Predicted yaw: the direction of motion, held over near-stationary steps. The one rule
+    for the predicted yaw, used by the collision metrics and the submission's psi_rad.
 
     Args:
       traj: float [M, K, F, 2]; cur_xy: float [M, 2]; cur_heading: float [M] rad.
@@ -207,7 +218,7 @@ def accumulate(
     speed_low_mps: float = 1.4,
     speed_high_mps: float = 11.0,
     max_modes: int = 6,
-    heading_min_step_m: float = 0.05,
+    heading_min_step_m: float = HEADING_MIN_STEP_M,
 ) -> dict:
     """Metric sums and counts of one batch (whole scenes).
 
@@ -215,7 +226,8 @@ def accumulate(
       rows: the benchmark rows (see ``hdgt_jax.benchmark_metrics``); uses ``REQUIRED``.
       lateral_threshold_m, lon_threshold_low_m, lon_threshold_high_m, speed_low_mps,
         speed_high_mps: the MR box (see the module docstring).
-      max_modes: modes scored (the first ones, i.e. the most likely).
+      max_modes: modes scored (the first ones, i.e. the most likely), and CrossCollisionRate's
+        divisor.
       heading_min_step_m: displacement below which the predicted heading is held.
 
     Returns:
@@ -258,7 +270,7 @@ def accumulate(
             continue
         egos = np.flatnonzero((scene == s) & full & is_ego)
         values = _scene_values(
-            ade[agents], fde[agents], miss[agents], centres[agents], width[agents]
+            ade[agents], fde[agents], miss[agents], centres[agents], width[agents], max_modes
         )
         if len(egos):
             e = egos[0]
@@ -272,10 +284,15 @@ def accumulate(
 
 
 def _scene_values(
-    ade: np.ndarray, fde: np.ndarray, miss: np.ndarray, centres: np.ndarray, width: np.ndarray
+    ade: np.ndarray,
+    fde: np.ndarray,
+    miss: np.ndarray,
+    centres: np.ndarray,
+    width: np.ndarray,
+    max_modes: int,
 ) -> dict[str, float]:
     """Joint metrics of one scene from its M agents' ade, fde, miss [M, K], centres
-    [M, K, F, 5, 2] and widths [M]."""
+    [M, K, F, 5, 2] and widths [M]; CrossCollisionRate is collisions / ``max_modes``."""
     i, j = np.triu_indices(len(width), k=1)
     collide = circles_collide(centres[i], centres[j], width[i, None, None], width[j, None, None])
     collided = np.any(collide, axis=(0, 2))  # [K]: any pair, any step
@@ -284,18 +301,21 @@ def _scene_values(
         "minJointADE": float(ade.mean(0).min()),
         "minJointFDE": float(fde.mean(0).min()),
         "minJointMR": float(miss_rate.min()),
-        "CrossCollisionRate": float(collided.mean()),
+        "CrossCollisionRate": float(collided.sum() / max_modes),
         "ConsistentMinJointMR": float(miss_rate[~collided].min()) if (~collided).any() else 1.0,
     }
 
 
-def finalize(acc: Mapping) -> dict[str, float | int]:
-    """Means of the accumulated metrics (NaN where nothing was counted) and the counts
-    ``num_targets`` (scored targets), ``num_skipped`` (targets with missing labels) and
-    ``num_scenes`` (scenes with a scored non-ego target)."""
-    out: dict[str, float | int] = {m: leaf_mean(acc["target"][m]) for m in TARGET_METRICS}
-    out.update({m: leaf_mean(acc["scene"][m]) for m in SCENE_METRICS})
+def finalize(acc: Mapping) -> dict[str, float | int | None]:
+    """Means of the accumulated metrics (None where nothing was counted) and the counts they
+    are over: ``num_targets`` (scored targets: minADE, minFDE, MR), ``num_scenes`` (scenes
+    with a scored non-ego target: the joint metrics), ``num_ego_scenes`` (those whose
+    interesting agent is fully observed: EgoCollisionRate), and ``num_skipped`` (targets
+    with missing labels)."""
+    out: dict[str, float | int | None] = {m: leaf_value(acc["target"][m]) for m in TARGET_METRICS}
+    out.update({m: leaf_value(acc["scene"][m]) for m in SCENE_METRICS})
     out["num_targets"] = acc["target"]["minADE"]["count"]
     out["num_skipped"] = acc["num_skipped"]
     out["num_scenes"] = acc["scene"]["minJointADE"]["count"]
+    out["num_ego_scenes"] = acc["scene"]["EgoCollisionRate"]["count"]
     return out

@@ -24,7 +24,8 @@ Agents (one per track, ordered by id):
     riderless_bicycle 1.7 x 0.6 and static / background 1 x 1 m; a 12 x 2.55 m city bus,
     bicycle and motorcycle sizes for the types the fixture lacks).
   * Targets: the focal track (``focal_track_id``, category 3; it must be valid at the
-    current step 49) and the scored tracks (category 2) valid at step 49.
+    current step 49) and the scored tracks (category 2) valid at step 49. Training uses
+    both; the single-agent benchmark metrics and the submission take the focal track alone.
   * Heading wrapped to [-pi, pi); velocities from the file (m/s).
 
 Map (``read_map``; parsed once per process and path):
@@ -804,13 +805,15 @@ def scenes_from_path(path: str, **kwargs: Any) -> Iterator[Scene]:
 
 @dataclasses.dataclass(frozen=True)
 class SubmissionRows:
-    """Forecasts for an AV2 submission, one entry per (scenario, track).
+    """Forecasts for an AV2 submission, one entry per (scenario, track): for the
+    single-agent leaderboard one entry per scenario, its focal track.
 
     Attributes (N forecast tracks, K modes):
       scenario_ids: str [N].
       track_names: str [N]  original AV2 track ids (``track_name`` maps agent ids back).
       trajectories: float [N, K, 60, 2]  global x, y per future step, m.
-      probabilities: float [N, K]  mode weights >= 0 (renormalised to sum 1 per row).
+      probabilities: float [N, K]  mode weights >= 0 (renormalised to sum 1 per row);
+        the tracks of one scenario must share them (av2 keeps one vector per scenario).
     """
 
     scenario_ids: np.ndarray
@@ -867,6 +870,17 @@ def _check_rows(path: str, rows: SubmissionRows | Mapping[str, Any]) -> tuple[np
     prob = prob / prob.sum(1, keepdims=True)
     if ((prob < 0) | (prob > 1)).any():  # cannot happen after the checks; the format demands it
         raise ValueError(f"{path}: probabilities outside [0, 1] after renormalising")
+    # av2's reader keeps one probability vector per scenario (its last track's): a second
+    # track with other probabilities would be read back with the wrong ones.
+    _, first, inverse = np.unique(sids, return_index=True, return_inverse=True)
+    differ = np.flatnonzero(~np.isclose(prob, prob[first][inverse], rtol=0, atol=1e-9).all(1))
+    if len(differ):
+        i = differ[0]
+        raise ValueError(
+            f"{path}: scenario {sids[i]!r}: tracks {tracks[first[inverse[i]]]!r} and "
+            f"{tracks[i]!r} have different probabilities, but av2 reads one probability "
+            "vector per scenario (the single-agent benchmark takes the focal track alone)"
+        )
     return sids, tracks, traj, prob
 
 
@@ -878,7 +892,10 @@ def write_submission(path: str, rows: SubmissionRows | Mapping[str, Any]) -> pa.
     Columns (av2 ``ChallengeSubmission.to_parquet``): scenario_id string, track_id string,
     probability double, predicted_trajectory_x / _y list<double> (60 values); one row per
     (scenario, track, mode), probabilities renormalised to sum 1 per (scenario, track).
-    Raises ValueError naming the path and the bad input.
+    av2's ``ChallengeSubmission.from_parquet`` groups by scenario and keeps one probability
+    vector per scenario, so the tracks of a scenario must share it (single-agent: write
+    the focal track alone, as ``evaluation.write_submission`` does). Raises ValueError
+    naming the path and the bad input.
     """
     sids, tracks, traj, prob = _check_rows(path, rows)
     k = traj.shape[1]

@@ -582,7 +582,7 @@ SUBMISSION_KEYS = ("scenario", "case_id", "track_id", "frame_ids", "timestamps_m
 
 
 def _submission_arrays(rows: Mapping[str, Any], multi_agent: bool) -> dict[str, np.ndarray]:
-    keys = SUBMISSION_KEYS + (("interesting_agent",) if multi_agent else ())
+    keys = SUBMISSION_KEYS + (("interesting_agent", "yaws") if multi_agent else ())
     missing = [k for k in keys if k not in rows]
     if missing:
         raise ValueError(f"write_submission: rows lack {missing}; needed: {list(keys)}")
@@ -603,10 +603,13 @@ def _submission_arrays(rows: Mapping[str, Any], multi_agent: bool) -> dict[str, 
         "frame_ids": (n, NUM_FUTURE),
         "timestamps_ms": (n, NUM_FUTURE),
         "interesting_agent": (n,),
+        "yaws": traj.shape[:3],
     }
     for k, shape in shapes.items():
         if k in out and out[k].shape != shape:
             raise ValueError(f"write_submission: {k} must have shape {shape}, got {out[k].shape}")
+    if multi_agent and not np.isfinite(out["yaws"]).all():
+        raise ValueError("write_submission: yaws hold non-finite values")
     for name in np.unique(out["scenario"]):
         if not name or "/" in str(name) or os.sep in str(name):
             raise ValueError(f"write_submission: bad scenario name {str(name)!r}")
@@ -621,10 +624,11 @@ def write_submission(out_dir: str, rows: Mapping[str, Any], *, multi_agent: bool
       rows: numpy-like arrays, one row per predicted track: ``scenario`` [N] str,
         ``case_id`` [N] int, ``track_id`` [N] int, ``frame_ids`` [N, 30] int,
         ``timestamps_ms`` [N, 30] int, ``trajectories`` [N, K, 30, 2] (m, K <= 6, most likely
-        first), and for ``multi_agent`` ``interesting_agent`` [N] bool.
-      multi_agent: the multi-agent columns (``interesting_agent``, ``psi_radK`` after each
-        mode's x, y; psi from the trajectory's direction via ``heading_from_motion``, held
-        while it moves slower than ``MIN_HEADING_SPEED``) instead of the single-agent ones.
+        first), and for ``multi_agent`` ``interesting_agent`` [N] bool and ``yaws``
+        [N, K, 30] rad (the predicted yaws the collision metrics score: evaluation passes
+        ``benchmark_metrics.interaction.motion_heading``'s, the local metrics' own).
+      multi_agent: the multi-agent columns (``interesting_agent``, ``psi_radK`` = ``yaws``
+        after each mode's x, y) instead of the single-agent ones.
 
     Returns:
       The paths written, sorted. Rows are ordered by case id, track id, frame.
@@ -656,8 +660,7 @@ def _submission_rows(a: Mapping[str, np.ndarray], i: int, multi_agent: bool) -> 
     traj = a["trajectories"][i].astype(np.float64)  # [K, 30, 2]
     channels = [traj[..., 0], traj[..., 1]]
     if multi_agent:
-        moving = np.ones(NUM_FUTURE, bool)
-        channels.append(np.stack([heading_from_motion(mode, moving, DT) for mode in traj]))
+        channels.append(a["yaws"][i].astype(np.float64))
     # [K, 30, C] -> [30, K * C]: x1, y1, (psi_rad1,) x2, ...
     values = np.stack(channels, -1).transpose(1, 0, 2).reshape(NUM_FUTURE, -1)
     ids = [int(a["case_id"][i]), int(a["track_id"][i])]

@@ -28,9 +28,11 @@ Scene conventions (beyond ``hdgt_jax.types``):
   Ids are the map feature ids (unique in a scenario).
 
 ``Scene.meta`` keys:
-  num_dropped_agents (int), dropped ({reason: count}; reasons ``type_unset``,
-  ``not_observed_in_history``), file (basename), record (record number in the file),
-  sdc_id (track id of the SDC or None), difficulty ({str(track id): DifficultyLevel} of the
+  scenario_id (str), num_dropped_agents (int), dropped ({reason: count}; reasons
+  ``type_unset``, ``not_observed_in_history``), file (basename), record (record number in the
+  file), sdc_id (track id of the SDC or None), tracks_to_predict (the track ids of
+  ``Scenario.tracks_to_predict``, in its order: the objects a challenge submission must
+  predict, ``waymo_submission.py``), difficulty ({str(track id): DifficultyLevel} of the
   tracks to predict), objects_of_interest (track ids), has_future (False for history-only test
   records), dropped_map ({reason: count} of map features not turned into lanes / signs),
   dropped_references ({relation: count} of references to absent lanes: prev, next, left,
@@ -63,7 +65,8 @@ CURRENT_STEP = NUM_HISTORY - 1
 NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 STOP_SIGN_SIZE_M = 1.0  # side of the square polygon that stands for a stop sign
 # Bump when the conversion changes, so preprocessing caches of older scenes are not reused.
-LOADER_VERSION = 1
+# 2: meta gained scenario_id and tracks_to_predict (read by the challenge submission).
+LOADER_VERSION = 2
 
 SPLIT_DIRS = {"train": "training", "val": "validation", "test": "testing"}
 FILE_PATTERN = "*.tfrecord*"
@@ -134,6 +137,7 @@ def scene_from_proto(scenario: Any, *, path: str = "<memory>", record: int = 0) 
     agents, agent_meta = _agents(scenario, num_steps, path, record)
     lanes, signs, map_meta = _map(scenario, path, record)
     meta = {
+        "scenario_id": str(scenario.scenario_id),
         **agent_meta,
         "file": os.path.basename(path),
         "record": int(record),
@@ -240,10 +244,11 @@ def _agents(scenario: Any, num_steps: int, path: str, record: int) -> tuple[Agen
         return kept[track_index]
 
     is_target = np.zeros(n, bool)
-    difficulty = {}
+    to_predict, difficulty = [], {}
     for pred in scenario.tracks_to_predict:
         row = target_row(pred.track_index, "Scenario.tracks_to_predict")
         is_target[row] = True
+        to_predict.append(int(ids[row]))
         difficulty[str(ids[row])] = int(pred.difficulty)
     is_ego = np.zeros(n, bool)
     sdc_id = None
@@ -275,6 +280,7 @@ def _agents(scenario: Any, num_steps: int, path: str, record: int) -> tuple[Agen
         "num_dropped_agents": int(sum(dropped.values())),
         "dropped": dict(dropped),
         "sdc_id": sdc_id,
+        "tracks_to_predict": to_predict,
         "difficulty": difficulty,
     }
     return agents, meta
@@ -455,6 +461,17 @@ class WaymoSource:
     def __getitem__(self, index: int) -> Scene:
         path, record, offset = self.locate(int(index))
         return parse_scenario(tfrecord.read_record(path, offset, record), path=path, record=record)
+
+    def agents_only(self, index: int) -> Scene:
+        """Scene ``index`` with its agents only (no map): what the benchmark metrics read
+        again at evaluation (Waymo's overlap rate tests every object, not only those the
+        graph's padding keeps), at about half the cost of the whole scene."""
+        path, record, offset = self.locate(int(index))
+        scenario = wp.Scenario()
+        scenario.ParseFromString(tfrecord.read_record(path, offset, record))
+        num_steps = _check_layout(scenario, path, record)
+        agents, _ = _agents(scenario, num_steps, path, record)
+        return Scene(str(scenario.scenario_id), DT, CURRENT_STEP, agents)
 
     def describe(self) -> dict[str, Any]:
         return {
