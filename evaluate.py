@@ -6,6 +6,11 @@ table and writes ``DIR/eval/<split>_<checkpoint>.json`` and ``.npz`` (prediction
 ``--baseline constant_velocity`` scores the constant-velocity baseline (K = 1, no checkpoint)
 on the same split and targets; ``--baseline mlp`` a run of ``configs/mlp_baseline.py``; both
 write ``DIR/eval/<split>_baseline_<name>.json`` / ``.npz`` with the same keys.
+
+Waymo: ``--submission OUT.tar.gz`` writes the challenge's ``MotionChallengeSubmission``
+shards, whose header comes from the ``--submission-*`` flags (``--submission-account`` and
+``--submission-method`` are required), and next to it ``OUT_report.json`` (for
+``OUT.tar.gz``): the scenarios and tracks it lacks.
 """
 
 from absl import app, flags
@@ -23,8 +28,43 @@ _SUBMISSION = flags.DEFINE_string(
     "submission",
     "",
     "Also write the benchmark's submission here (INTERACTION: a directory of CSVs; "
-    "Argoverse 2: a .parquet file); usually with --split test.",
+    "Argoverse 2: a .parquet file; Waymo: a .tar.gz); usually with --split test.",
 )
+# The header of a Waymo submission (MotionChallengeSubmission fields).
+_SUBMISSION_HEADER = {
+    "account_name": flags.DEFINE_string(
+        "submission-account", "", "Waymo: the email of the account registered at waymo.com/open."
+    ),
+    "unique_method_name": flags.DEFINE_string(
+        "submission-method", "", "Waymo: the method's short, unique name on the leaderboard."
+    ),
+    "authors": flags.DEFINE_multi_string(
+        "submission-authors", [], "Waymo: the authors (comma-separated or repeated)."
+    ),
+    "affiliation": flags.DEFINE_string("submission-affiliation", "", "Waymo: the affiliation."),
+    "description": flags.DEFINE_string(
+        "submission-description", "", "Waymo: a brief description of the method."
+    ),
+    "method_link": flags.DEFINE_string(
+        "submission-method-link", "", "Waymo: a link to the paper or code of the method."
+    ),
+    "uses_lidar_data": flags.DEFINE_bool(
+        "submission-uses-lidar", False, "Waymo: the model uses the dataset's lidar data."
+    ),
+    "uses_camera_data": flags.DEFINE_bool(
+        "submission-uses-camera", False, "Waymo: the model uses the dataset's camera data."
+    ),
+    "uses_public_model_pretraining": flags.DEFINE_bool(
+        "submission-uses-public-pretraining",
+        False,
+        "Waymo: the model was pre-trained with public open-source models (LLM / VLM).",
+    ),
+    "public_model_names": flags.DEFINE_multi_string(
+        "submission-public-model-names",
+        [],
+        "Waymo: the public models used, if any (comma-separated or repeated).",
+    ),
+}
 _BASELINE = flags.DEFINE_enum(
     "baseline",
     "",
@@ -57,6 +97,7 @@ def main(argv):
             split=_SPLIT.value,
             submission=_SUBMISSION.value,
             baseline=_BASELINE.value,
+            submission_header={k: f.value for k, f in _SUBMISSION_HEADER.items()},
         )
 
 

@@ -11,6 +11,8 @@ Exports the message classes ``Scenario``, ``Track``, ``ObjectState``, ``Required
 ``DynamicMapState``, ``TrafficSignalLaneState``, ``MapFeature``, ``MapPoint``, ``LaneCenter``,
 ``LaneNeighbor``, ``BoundarySegment``, ``RoadLine``, ``RoadEdge``, ``StopSign``, ``Crosswalk``,
 ``SpeedBump``, ``Driveway``; nested enums are reachable as e.g. ``Track.TYPE_VEHICLE``.
+``build_schema`` adds further files of the same package to the same pool (the challenge
+submission schema of ``waymo_submission.py``).
 """
 
 from __future__ import annotations
@@ -177,18 +179,34 @@ _ENUMS: dict[tuple[str, str], list[tuple[str, int]]] = {
 }
 
 
-def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
-    fdp = descriptor_pb2.FileDescriptorProto(
-        name="hdgt_jax/waymo_scenario.proto", package=PACKAGE, syntax="proto2"
-    )
-    for name, fields in _MESSAGES.items():
+def build_schema(
+    file_name: str,
+    messages: dict[str, list[tuple]],
+    *,
+    oneofs: dict[str, tuple[str, set[str]]] | None = None,
+    enums: dict[tuple[str, str], list[tuple[str, int]]] | None = None,
+) -> dict[str, type]:
+    """Adds one proto2 file of package ``waymo.open_dataset`` to this module's private pool.
+
+    Args:
+      file_name: the file's name in the pool (unique).
+      messages: message -> [(name, number, label, type[, packed])], as ``_MESSAGES``.
+      oneofs: message -> (oneof name, its fields): one oneof per message at most.
+      enums: (message, enum name) -> [(value name, number)]: enums nested in a message.
+
+    Returns:
+      {message name: its generated class}.
+    """
+    oneofs, enums = oneofs or {}, enums or {}
+    fdp = descriptor_pb2.FileDescriptorProto(name=file_name, package=PACKAGE, syntax="proto2")
+    for name, fields in messages.items():
         msg = fdp.message_type.add(name=name)
-        for (outer, enum_name), values in _ENUMS.items():
+        for (outer, enum_name), values in enums.items():
             if outer == name:
                 enum = msg.enum_type.add(name=enum_name)
                 for value_name, number in values:
                     enum.value.add(name=value_name, number=number)
-        oneof_name, oneof_fields = _ONEOFS.get(name, ("", set()))
+        oneof_name, oneof_fields = oneofs.get(name, ("", set()))
         if oneof_name:
             msg.oneof_decl.add(name=oneof_name)
         for field_name, number, label, type_name, *packed in fields:
@@ -205,31 +223,30 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
                 field.options.packed = True
             if field_name in oneof_fields:
                 field.oneof_index = 0
-    return fdp
+    _POOL.Add(fdp)
+    return {
+        name: message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+        for name in messages
+    }
 
 
 _POOL = descriptor_pool.DescriptorPool()
-_POOL.Add(_file_descriptor())
+_CLASSES = build_schema("hdgt_jax/waymo_scenario.proto", _MESSAGES, oneofs=_ONEOFS, enums=_ENUMS)
 
-
-def _message_class(name: str):
-    return message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
-
-
-Scenario = _message_class("Scenario")
-Track = _message_class("Track")
-ObjectState = _message_class("ObjectState")
-RequiredPrediction = _message_class("RequiredPrediction")
-DynamicMapState = _message_class("DynamicMapState")
-TrafficSignalLaneState = _message_class("TrafficSignalLaneState")
-MapFeature = _message_class("MapFeature")
-MapPoint = _message_class("MapPoint")
-LaneCenter = _message_class("LaneCenter")
-LaneNeighbor = _message_class("LaneNeighbor")
-BoundarySegment = _message_class("BoundarySegment")
-RoadLine = _message_class("RoadLine")
-RoadEdge = _message_class("RoadEdge")
-StopSign = _message_class("StopSign")
-Crosswalk = _message_class("Crosswalk")
-SpeedBump = _message_class("SpeedBump")
-Driveway = _message_class("Driveway")
+Scenario = _CLASSES["Scenario"]
+Track = _CLASSES["Track"]
+ObjectState = _CLASSES["ObjectState"]
+RequiredPrediction = _CLASSES["RequiredPrediction"]
+DynamicMapState = _CLASSES["DynamicMapState"]
+TrafficSignalLaneState = _CLASSES["TrafficSignalLaneState"]
+MapFeature = _CLASSES["MapFeature"]
+MapPoint = _CLASSES["MapPoint"]
+LaneCenter = _CLASSES["LaneCenter"]
+LaneNeighbor = _CLASSES["LaneNeighbor"]
+BoundarySegment = _CLASSES["BoundarySegment"]
+RoadLine = _CLASSES["RoadLine"]
+RoadEdge = _CLASSES["RoadEdge"]
+StopSign = _CLASSES["StopSign"]
+Crosswalk = _CLASSES["Crosswalk"]
+SpeedBump = _CLASSES["SpeedBump"]
+Driveway = _CLASSES["Driveway"]
