@@ -12,8 +12,13 @@ and a trained run of the map-free MLP (``model/mlp_baseline.py``).
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
+import contextlib
+import importlib
 import json
 import math
+import multiprocessing
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -96,34 +101,104 @@ def target_rows(
     return rows
 
 
-def scene_objects(
-    bench: Any, source: Any, cached: pipeline.CachedSplit, scenes: np.ndarray
-) -> dict[str, np.ndarray]:
-    """Every object of the given cached scenes, read again from the dataset (``source``):
-    the graph keeps the agents that fit its padding, a benchmark such as Waymo's overlap
-    rate tests the predictions against all of them (``bench.scene_objects`` per scene).
+class SceneObjects:
+    """Every object of the cached scenes, read again from the dataset (``source``): the graph
+    keeps the agents that fit its padding, a benchmark such as Waymo's overlap rate tests
+    the predictions against all of them (``bench.scene_objects`` of each scene).
 
-    ``scenes``: int [N] indices into ``cached``; the source index of each skips the scenes
-    that failed to build (``cached.failed``), and the scene ids must agree.
+    Evaluation asks for scenes in split order, so the reads run ``ahead`` scenes ahead of
+    use in ``workers`` processes (0 or 1: in this process, when asked). The source index of
+    a cached scene skips the scenes that failed to build (``cached.failed``), and the scene
+    ids must agree. Use as a context manager (or call ``close``).
     """
-    failed = {int(f["index"]) for f in cached.failed}
-    if len(source) != len(cached) + len(failed):
-        raise ValueError(
-            f"cache {cached.directory}: {len(cached)} scenes + {len(failed)} failed, but the "
-            f"dataset has {len(source)}; delete the cache to rebuild it"
-        )
-    order = [i for i in range(len(source)) if i not in failed]
-    read = getattr(source, "agents_only", source.__getitem__)  # skips the map where it can
-    parts = []
-    for s in np.unique(np.asarray(scenes)).tolist():
-        scene = read(order[s])
-        if str(scene.scene_id) != cached.scene_ids[s]:
+
+    def __init__(
+        self,
+        bench: Any,
+        source: Any,
+        cached: pipeline.CachedSplit,
+        *,
+        workers: int = 0,
+        ahead: int = 64,
+    ):
+        failed = {int(f["index"]) for f in cached.failed}
+        if len(source) != len(cached) + len(failed):
             raise ValueError(
-                f"cache {cached.directory}: scene {s} is {cached.scene_ids[s]!r}, the dataset "
-                f"has {scene.scene_id!r} there; delete the cache to rebuild it"
+                f"cache {cached.directory}: {len(cached)} scenes + {len(failed)} failed, but "
+                f"the dataset has {len(source)}; delete the cache to rebuild it"
             )
-        parts.append(bench.scene_objects(scene, s))
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        order = [i for i in range(len(source)) if i not in failed]
+        self._tasks = [
+            (s, order[s], cached.scene_ids[s], cached.directory) for s in range(len(cached))
+        ]
+        self._pending: collections.deque = collections.deque()
+        self._next, self._ahead = 0, max(int(ahead), 1)
+        self._pool = None
+        _init_object_reader(bench.__name__, source)
+        if workers > 1:
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_object_reader,
+                initargs=(bench.__name__, source),
+            )
+
+    def get(self, scenes: np.ndarray) -> dict[str, np.ndarray]:
+        """The objects of ``scenes`` (int [N] cached indices, repeats allowed)."""
+        parts = []
+        self._fill()
+        for s in np.unique(np.asarray(scenes)).tolist():
+            while self._pending and self._pending[0][0] < s:
+                self._pending.popleft()[1].cancel()
+            if not self._pending or self._pending[0][0] != s:  # not read ahead: read it now
+                self._next = max(self._next, s + 1)
+                parts.append(_read_scene_objects(self._tasks[s]))
+            else:
+                parts.append(self._pending.popleft()[1].result())
+            self._fill()
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def _fill(self) -> None:
+        if self._pool is None:
+            return
+        while len(self._pending) < self._ahead and self._next < len(self._tasks):
+            task = self._tasks[self._next]
+            self._pending.append((self._next, self._pool.submit(_read_scene_objects, task)))
+            self._next += 1
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> SceneObjects:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+_OBJECT_READER: dict[str, Any] = {}
+
+
+def _init_object_reader(bench: str, source: Any) -> None:
+    _OBJECT_READER.update(bench=bench, source=source)
+
+
+def _read_scene_objects(task: tuple[int, int, str, str]) -> dict[str, np.ndarray]:
+    """``bench.scene_objects`` of cached scene ``s`` = source scene ``index`` (in a reader
+    process or this one; ``_OBJECT_READER`` holds the benchmark module's name and the
+    source)."""
+    s, index, scene_id, directory = task
+    source = _OBJECT_READER["source"]
+    read = getattr(source, "agents_only", source.__getitem__)  # skips the map where it can
+    scene = read(index)
+    if str(scene.scene_id) != scene_id:
+        raise ValueError(
+            f"cache {directory}: scene {s} is {scene_id!r}, the dataset has "
+            f"{scene.scene_id!r} there; delete the cache to rebuild it"
+        )
+    return importlib.import_module(_OBJECT_READER["bench"]).scene_objects(scene, s)
 
 
 def benchmark_module(dataset: str) -> Any | None:
@@ -394,20 +469,28 @@ def evaluate(
     batch_size = config.train.eval_batch_size
     accumulated, rows, targets = None, [], []
     host_batches = pipeline.eval_batches(cached, batch_size)
-    for batch in _device_batches(cached, batch_size, mesh, desc=f"eval {split}", progress=progress):
-        acc = eval_step(params, batch)
-        accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-        host, pred = next(host_batches), gather(predict(params, batch))
-        rows.append(scene_rows(host, pred, cached.scene_ids))
-        target = target_rows(host, pred, cached.scene_meta) if bench or submission else {}
-        if bench:
-            extra = {}
-            if hasattr(bench, "scene_objects") and len(target["scene"]):  # Waymo's overlaps
-                extra["objects"] = scene_objects(bench, source, cached, target["scene"])
-            bench_acc = bench.merge(bench_acc, bench.accumulate(target, **bench_kwargs, **extra))
-        if submission:
-            keep = ("scene", "agent_id", "is_ego", "traj", "prob", "cur_xy", "cur_heading")
-            targets.append({k: target[k] for k in keep})
+    objects = None  # Waymo's overlap rate: every object of each scene, read again
+    if bench is not None and hasattr(bench, "scene_objects"):
+        objects = SceneObjects(bench, source, cached, workers=int(config.data.num_workers))
+    with objects or contextlib.nullcontext():
+        for batch in _device_batches(
+            cached, batch_size, mesh, desc=f"eval {split}", progress=progress
+        ):
+            acc = eval_step(params, batch)
+            accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
+            host, pred = next(host_batches), gather(predict(params, batch))
+            rows.append(scene_rows(host, pred, cached.scene_ids))
+            target = target_rows(host, pred, cached.scene_meta) if bench or submission else {}
+            if bench:
+                extra = {}
+                if objects is not None and len(target["scene"]):  # Waymo's overlap rate
+                    extra["objects"] = objects.get(target["scene"])
+                bench_acc = bench.merge(
+                    bench_acc, bench.accumulate(target, **bench_kwargs, **extra)
+                )
+            if submission:
+                keep = ("scene", "agent_id", "is_ego", "traj", "prob", "cur_xy", "cur_heading")
+                targets.append({k: target[k] for k in keep})
     result = finalize(accumulated)
     out = {
         **result["overall"],

@@ -294,14 +294,21 @@ def test_evaluation_reads_every_object_of_the_right_scene(tmp_path):
     np.testing.assert_array_equal(only.agents.xy, full[2].agents.xy)
     np.testing.assert_array_equal(only.agents.length, full[2].agents.length)
     cached = _Cached((full[0].scene_id, full[2].scene_id), ({"index": 1, "error": "x"},))
-    objects = evaluation.scene_objects(waymo, source, cached, np.array([1, 1, 0]))
     agents = [full[0].agents, full[2].agents]
-    assert len(objects["id"]) == sum(a.num for a in agents) > 50
-    np.testing.assert_array_equal(objects["scene"], np.repeat([0, 1], [a.num for a in agents]))
-    np.testing.assert_array_equal(objects["id"][objects["scene"] == 1], full[2].agents.ids)
-    assert objects["xy"].shape[1] == waymo_data.NUM_FUTURE
+    for workers in (0, 2):  # in this process, and read ahead in 2 processes
+        with evaluation.SceneObjects(waymo, source, cached, workers=workers) as reader:
+            objects = reader.get(np.array([0, 0]))
+            objects = {
+                k: np.concatenate([v, reader.get(np.array([1]))[k]]) for k, v in objects.items()
+            }
+        assert len(objects["id"]) == sum(a.num for a in agents) > 50
+        np.testing.assert_array_equal(objects["scene"], np.repeat([0, 1], [a.num for a in agents]))
+        np.testing.assert_array_equal(objects["id"][objects["scene"] == 1], full[2].agents.ids)
+        assert objects["xy"].shape[1] == waymo_data.NUM_FUTURE
     with pytest.raises(ValueError, match="delete the cache"):
-        evaluation.scene_objects(waymo, source, _Cached(cached.scene_ids, ()), np.array([0]))
+        evaluation.SceneObjects(waymo, source, _Cached(cached.scene_ids, ()))
     swapped = _Cached(cached.scene_ids[::-1], cached.failed)
-    with pytest.raises(ValueError, match="the dataset has"):
-        evaluation.scene_objects(waymo, source, swapped, np.array([0]))
+    for workers in (0, 2):
+        with evaluation.SceneObjects(waymo, source, swapped, workers=workers) as reader:
+            with pytest.raises(ValueError, match="the dataset has"):
+                reader.get(np.array([0]))
