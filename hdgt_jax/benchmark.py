@@ -62,6 +62,7 @@ from hdgt_jax.types import (
     EDGE_TYPES,
     AgentType,
     Batch,
+    BoundaryType,
     EdgeSet,
     EdgeType,
     LaneType,
@@ -126,6 +127,7 @@ def w_graph(seed: int, cfg: GraphConfig | None = None) -> SceneGraph:
     allow, poses consistent with random reference poses."""
     cfg = cfg or w_graph_config()
     rng = np.random.default_rng(seed)
+    attr_rng = np.random.default_rng([seed, 28])
     types = np.concatenate([np.full(n, int(t)) for t, n in W_AGENTS.items()])
     real = {
         "agent": min(len(types), cfg.max_agents),
@@ -190,6 +192,10 @@ def w_graph(seed: int, cfg: GraphConfig | None = None) -> SceneGraph:
         lane_type=(rng.integers(1, len(LaneType), l_) * masks["lane"]).astype(i32),
         lane_light=rng.integers(0, len(LightState), (l_, h)).astype(i32),
         lane_stop=rng.random(l_) < 0.1,
+        # Map attributes from their own stream: the rest of workload W stays as it was.
+        lane_boundary=attr_rng.integers(0, len(BoundaryType), (l_, 2)).astype(i32),
+        lane_speed_limit=np.where(attr_rng.random(l_) < 0.5, 13.4, 0.0).astype(f32),
+        lane_intersection=attr_rng.random(l_) < 0.2,
         lane_mask=masks["lane"],
         lane_ref=refs["lane"].astype(f32),
         sign_points=sign_points.astype(f32),

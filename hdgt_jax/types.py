@@ -42,6 +42,20 @@ class LaneType(enum.IntEnum):
     BIKE_LANE = 3
 
 
+class BoundaryType(enum.IntEnum):
+    """The line along a lane's left or right side, as far as the map says (each loader maps
+    its own line types onto these: README, Datasets, "Map attributes")."""
+
+    UNKNOWN = 0  # the map does not say
+    NONE = 1  # no painted line (virtual, implicit)
+    BROKEN = 2  # a single broken line: lane change allowed
+    SOLID = 3  # a single solid line
+    DOUBLE_BROKEN = 4
+    DOUBLE_SOLID = 5
+    MIXED = 6  # a solid and a broken line side by side (passing allowed from one side)
+    ROAD_EDGE = 7  # curb, road border, guard rail: the end of the road
+
+
 class SignType(enum.IntEnum):
     """Non-drivable map elements (the paper's "traffic signs")."""
 
@@ -201,6 +215,17 @@ class Lane:
       prev, next: ids of predecessor / successor lanes.
       light: int32 [H] ``LightState`` per observed step (steps 0..current_step).
       stop_controlled: the lane is controlled by a stop sign.
+      speed_limit: m/s; 0 where the map gives none.
+      is_intersection: the lane lies inside an intersection (AV2 ``is_intersection``, Waymo
+        ``interpolating``).
+      left_boundary, right_boundary: the lines along the lane's sides, as ``(start_m, end_m,
+        BoundaryType)`` stretches of arc length along the centerline from its first point;
+        empty where the map says nothing (``BoundaryType.UNKNOWN`` everywhere).
+      neighbor_spans: {neighbour id: (start_m, end_m, nbr_start_m, nbr_end_m)}, for
+        neighbours of ``left`` / ``right`` whose adjacency the map limits to a stretch: the
+        stretch along this lane and along the neighbour (arc length from each centerline's
+        first point). A neighbour without an entry is adjacent wherever the two lanes lie
+        side by side.
     """
 
     id: int
@@ -212,6 +237,13 @@ class Lane:
     next: tuple[int, ...] = ()
     light: np.ndarray | None = None
     stop_controlled: bool = False
+    speed_limit: float = 0.0
+    is_intersection: bool = False
+    left_boundary: tuple[tuple[float, float, int], ...] = ()
+    right_boundary: tuple[tuple[float, float, int], ...] = ()
+    neighbor_spans: Mapping[int, tuple[float, float, float, float]] = dataclasses.field(
+        default_factory=dict
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,6 +482,9 @@ def _validate_lanes(scene: Scene) -> None:
                 _fail(scene, f"{field}.{rel}", f"the lane names itself ({_REPAIR})")
         if int(lane.lane_type) not in lane_types:
             _fail(scene, f"lanes[{lane.id}].lane_type", f"unknown lane type id {lane.lane_type}")
+        problem = _lane_attribute_problem(lane)
+        if problem is not None:
+            _fail(scene, f"{field}.{problem[0]}", problem[1])
         for rel in ("left", "right", "prev", "next"):
             for other in getattr(lane, rel):
                 if other not in id_set:
@@ -466,6 +501,55 @@ def _validate_lanes(scene: Scene) -> None:
             bad = [int(v) for v in light if int(v) not in light_states]
             if bad:
                 _fail(scene, f"lanes[{lane.id}].light", f"unknown traffic-light state {bad[0]}")
+
+
+_BOUNDARY_TYPES = frozenset(int(v) for v in BoundaryType)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_
+    )
+
+
+def _stretch_problem(values: Any, size: int) -> str | None:
+    """Why ``values`` is not ``size`` finite numbers whose first two are a start <= end."""
+    if not (isinstance(values, tuple | list) and len(values) == size):
+        return f"expected {size} numbers, got {values!r}"
+    if not all(_is_number(v) and np.isfinite(v) for v in values):
+        return f"expected finite numbers, got {values!r}"
+    if values[0] > values[1] or (size == 4 and values[2] > values[3]):
+        return f"a stretch must start before it ends, got {values!r}"
+    return None
+
+
+def _lane_attribute_problem(lane: Lane) -> tuple[str, str] | None:
+    """(field, message) of the first bad speed limit, intersection flag, boundary or
+    neighbour span of ``lane``; None when they are all well-formed."""
+    if not (_is_number(lane.speed_limit) and np.isfinite(lane.speed_limit)) or (
+        lane.speed_limit < 0
+    ):
+        return (
+            "speed_limit",
+            f"expected a finite speed >= 0 m/s (0: unknown), got {lane.speed_limit!r}",
+        )
+    if not isinstance(lane.is_intersection, bool | np.bool_):
+        return "is_intersection", f"expected a bool, got {type(lane.is_intersection).__name__}"
+    for side in ("left_boundary", "right_boundary"):
+        for stretch in getattr(lane, side):
+            problem = _stretch_problem(stretch, 3)
+            if problem is None and int(stretch[2]) not in _BOUNDARY_TYPES:
+                problem = f"unknown boundary type id {stretch[2]!r}"
+            if problem is not None:
+                return side, problem
+    neighbours = set(lane.left) | set(lane.right)
+    for other, span in dict(lane.neighbor_spans).items():
+        if other not in neighbours:
+            return "neighbor_spans", f"lane {other!r} is not a left or right neighbour"
+        problem = _stretch_problem(span, 4)
+        if problem is not None:
+            return "neighbor_spans", f"neighbour {other}: {problem}"
+    return None
 
 
 def _validate_signs(scene: Scene) -> None:
@@ -531,6 +615,14 @@ def _lanes_pass(scene: Scene, id_set: set, lane_types: set, light_states: set) -
                 if lane.id in rel or not id_set.issuperset(rel):
                     return False
             if int(lane.lane_type) not in lane_types:
+                return False
+            if (
+                lane.speed_limit
+                or lane.is_intersection is not False
+                or lane.left_boundary
+                or lane.right_boundary
+                or lane.neighbor_spans
+            ) and _lane_attribute_problem(lane) is not None:
                 return False
             if lane.light is not None:
                 light = lane.light
@@ -625,6 +717,11 @@ class SceneGraph:
       lane_type: int32 [L]            ``LaneType``.
       lane_light: int32 [L, H]        ``LightState`` per observed step.
       lane_stop: bool [L]             stop-sign controlled.
+      lane_boundary: int32 [L, 2]     ``BoundaryType`` of the piece's left and right side (at
+                                      its middle); the ``lane_left`` / ``lane_right`` in-edges
+                                      of a piece cross its left / right side.
+      lane_speed_limit: float32 [L]   m/s; 0 where the map gives none.
+      lane_intersection: bool [L]     inside an intersection.
       lane_mask: bool [L]
       lane_ref: float32 [L, 3]        middle point, first->last direction.
     Signs:
@@ -662,6 +759,9 @@ class SceneGraph:
     lane_type: chex.Array
     lane_light: chex.Array
     lane_stop: chex.Array
+    lane_boundary: chex.Array
+    lane_speed_limit: chex.Array
+    lane_intersection: chex.Array
     lane_mask: chex.Array
     lane_ref: chex.Array
     sign_points: chex.Array
@@ -706,7 +806,17 @@ class SceneGraph:
         chex.assert_shape(self.agent_future_state, (*b, a, f, 3))
         chex.assert_shape(self.agent_ref, (*b, a, 3))
         chex.assert_shape(self.lane_points, (*b, n_lane, p, 2))
-        chex.assert_shape([self.lane_type, self.lane_stop, self.lane_mask], (*b, n_lane))
+        chex.assert_shape(
+            [
+                self.lane_type,
+                self.lane_stop,
+                self.lane_speed_limit,
+                self.lane_intersection,
+                self.lane_mask,
+            ],
+            (*b, n_lane),
+        )
+        chex.assert_shape(self.lane_boundary, (*b, n_lane, 2))
         chex.assert_shape(self.lane_light, (*b, n_lane, h))
         chex.assert_shape(self.lane_ref, (*b, n_lane, 3))
         chex.assert_shape(self.sign_points, (*b, n_sign, q, 2))
@@ -720,6 +830,7 @@ class SceneGraph:
                 self.agent_ref,
                 self.lane_points,
                 self.lane_ref,
+                self.lane_speed_limit,
                 self.sign_points,
                 self.sign_ref,
             ],
@@ -731,6 +842,7 @@ class SceneGraph:
                 self.agent_id,
                 self.lane_type,
                 self.lane_light,
+                self.lane_boundary,
                 self.sign_type,
                 self.scene_index,
             ],
@@ -744,6 +856,7 @@ class SceneGraph:
                 self.agent_future_mask,
                 self.lane_mask,
                 self.lane_stop,
+                self.lane_intersection,
                 self.sign_mask,
             ],
             jnp.bool_,
@@ -806,6 +919,9 @@ INPUT_GROUPS: tuple[InputGroup, ...] = (
     InputGroup("lane_type", "lane_type", continuous=False),
     InputGroup("lane_light", "lane_light", continuous=False),
     InputGroup("lane_stop", "lane_stop", continuous=False),
+    InputGroup("lane_boundary", "lane_boundary", continuous=False),
+    InputGroup("lane_speed_limit", "lane_speed_limit"),
+    InputGroup("lane_intersection", "lane_intersection", continuous=False),
     InputGroup("sign_points", "sign_points"),
     InputGroup("sign_type", "sign_type", continuous=False),
     *(InputGroup(f"delta_pose/{e}", f"edges/{e}/pose") for e in EDGE_TYPES),

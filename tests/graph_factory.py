@@ -20,6 +20,7 @@ from hdgt_jax.ops import geometry
 from hdgt_jax.types import (
     EDGE_TYPES,
     AgentType,
+    BoundaryType,
     EdgeSet,
     EdgeType,
     LaneType,
@@ -94,6 +95,9 @@ class GlobalScene:
     lane_type: np.ndarray
     lane_light: np.ndarray  # int [L, H]
     lane_stop: np.ndarray
+    lane_boundary: np.ndarray  # int [L, 2]
+    lane_speed_limit: np.ndarray  # [L] m/s
+    lane_intersection: np.ndarray  # bool [L]
     lane_mask: np.ndarray
     sign_points: np.ndarray  # [S, Q, 2]
     sign_type: np.ndarray
@@ -139,6 +143,7 @@ def _edges(
 def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
     """A random scene: moving agents, curved lanes, polyline and polygon signs."""
     rng = np.random.default_rng(seed)
+    attr_rng = np.random.default_rng([seed, 28])
     a, h, f = sizes.max_agents, sizes.history, sizes.future
     speed = rng.uniform(0, 12, (a, 1))
     heading = rng.uniform(-np.pi, np.pi, (a, 1)) + np.cumsum(
@@ -193,6 +198,15 @@ def random_scene(seed: int, sizes: Sizes = Sizes()) -> GlobalScene:
         lane_type=rng.integers(0, len(LaneType), sizes.max_lanes).astype(np.int32),
         lane_light=rng.integers(0, len(LightState), (sizes.max_lanes, h)).astype(np.int32),
         lane_stop=rng.random(sizes.max_lanes) < 0.3,
+        # The map attributes added later draw from their own stream, so that the scenes'
+        # other values stay what they were.
+        lane_boundary=attr_rng.integers(0, len(BoundaryType), (sizes.max_lanes, 2)).astype(
+            np.int32
+        ),
+        lane_speed_limit=np.where(
+            attr_rng.random(sizes.max_lanes) < 0.7, attr_rng.uniform(5, 30, sizes.max_lanes), 0.0
+        ),
+        lane_intersection=attr_rng.random(sizes.max_lanes) < 0.3,
         lane_mask=np.arange(sizes.max_lanes) < sizes.lanes,
         sign_points=sign_points,
         sign_type=sign_type.astype(np.int32),
@@ -279,6 +293,9 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         lane_type=i32(scene.lane_type),
         lane_light=i32(scene.lane_light),
         lane_stop=scene.lane_stop.copy(),
+        lane_boundary=i32(scene.lane_boundary),
+        lane_speed_limit=f32(scene.lane_speed_limit),
+        lane_intersection=scene.lane_intersection.copy(),
         lane_mask=scene.lane_mask.copy(),
         lane_ref=f32(r["lane"]),
         sign_points=f32(geometry.to_local(scene.sign_points, r["sign"][:, None])),
@@ -321,7 +338,17 @@ _NODE_FIELDS = {
         "agent_ref",
         "agent_id",
     ),
-    "lane": ("lane_points", "lane_type", "lane_light", "lane_stop", "lane_mask", "lane_ref"),
+    "lane": (
+        "lane_points",
+        "lane_type",
+        "lane_light",
+        "lane_stop",
+        "lane_boundary",
+        "lane_speed_limit",
+        "lane_intersection",
+        "lane_mask",
+        "lane_ref",
+    ),
     "sign": ("sign_points", "sign_type", "sign_mask", "sign_ref"),
 }
 # Fields that must stay False on padded rows; ids must stay in range.
@@ -330,6 +357,7 @@ _ID_RANGE = {
     "agent_type": len(AgentType),
     "lane_type": len(LaneType),
     "lane_light": len(LightState),
+    "lane_boundary": len(BoundaryType),
     "sign_type": len(SignType),
 }
 

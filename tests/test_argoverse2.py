@@ -6,6 +6,7 @@ raw parquet / JSON (pyarrow, json) and an independent copy of av2's ``interp_arc
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import pathlib
@@ -20,7 +21,8 @@ import pytest
 from hdgt_jax.data import argoverse2 as av2
 from hdgt_jax.data.graph import build_graph, graph_summary
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.types import AgentType, LaneType, SignType
+from hdgt_jax.data.repair import repair_scene
+from hdgt_jax.types import Agents, AgentType, BoundaryType, LaneType, Scene, SignType
 from tests.scene_factory import transform_scene
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
@@ -545,3 +547,110 @@ def test_benchmark_and_submission_take_the_focal_track_only(tmp_path):
     tracks, probabilities = _av2_reader_probabilities(path)[SID]
     assert tracks == {str(FOCAL_ID)}
     np.testing.assert_allclose(probabilities, [0.5, 0.2, 0.1, 0.1, 0.05, 0.05])
+
+
+# ----------------------------------------------------------------------------------------
+# What the map says beyond the geometry: implicit predecessors, intersections, mark types
+# ----------------------------------------------------------------------------------------
+
+
+def _map_scene(lanes) -> Scene:
+    """A one-agent scene around a map's lanes, through the loaders' repair pass."""
+    agents = Agents(
+        ids=np.array([1]),
+        types=np.zeros(1, np.int32),
+        xy=np.tile(lanes[0].centerline[0], (1, 110, 1)),
+        vel=np.zeros((1, 110, 2)),
+        heading=np.zeros((1, 110)),
+        length=np.full((1, 110), 4.0),
+        width=np.full((1, 110), 2.0),
+        valid=np.ones((1, 110), bool),
+        is_target=np.ones(1, bool),
+    )
+    return repair_scene(Scene("map", 0.1, 49, agents, tuple(lanes))).validate()
+
+
+@pytest.mark.parametrize("name, missing", list(zip(sorted(MAPS_ONLY), (80, 117), strict=True)))
+def test_predecessors_are_rebuilt_from_the_successors(name, missing):
+    """av2's map API derives predecessors from the successor graph: on these real maps 80 /
+    117 successor links have no stored predecessor. The repair pass adds them and counts
+    them, and the graph then has as many lane_prev as lane_next edges."""
+    path = AV2_DIR / "maps_only" / name
+    segs = json.loads(path.read_text())["lane_segments"]
+    stored = {(int(i), p) for i, s in segs.items() for p in s["predecessors"] if str(p) in segs}
+    implied = {(n, int(i)) for i, s in segs.items() for n in s["successors"] if str(n) in segs}
+    assert len(implied - stored) == missing  # independent of the loader
+    scene = _map_scene(av2.read_map(str(path)).lanes)
+    assert scene.meta["added"] == {"lane_prev": missing}
+    got = {(lane.id, p) for lane in scene.lanes for p in lane.prev}
+    assert got == stored | implied
+    for lane in scene.lanes:  # prev and next now agree both ways
+        by_id = {x.id: x for x in scene.lanes}
+        assert all(lane.id in by_id[n].prev for n in lane.next)
+        assert all(lane.id in by_id[p].next for p in lane.prev)
+    cfg = dataclasses.replace(CFG, max_lanes=512, lane_split_m=1e6)  # one piece per lane
+    summary = graph_summary(build_graph(scene, cfg))
+    # Edges kept plus those beyond the slot cap (a lane with 5 successors on one map).
+    links = {r: summary["edges"][r] + summary["truncated"][r] for r in ("lane_prev", "lane_next")}
+    assert links["lane_prev"] == links["lane_next"] == len(stored | implied)
+
+
+def test_intersections_and_mark_types_reach_the_lanes_and_the_graph(scene, raw_map):
+    segs = {int(k): v for k, v in raw_map["lane_segments"].items()}
+    for lane in scene.lanes:
+        seg = segs[lane.id]
+        assert lane.is_intersection is seg["is_intersection"]
+        length = float(np.linalg.norm(np.diff(lane.centerline, axis=0), axis=-1).sum())
+        for side in ("left", "right"):
+            ((start, end, kind),) = getattr(lane, f"{side}_boundary")
+            assert start == 0.0 and end == pytest.approx(length, abs=1e-9)
+            assert kind == av2.BOUNDARY_TYPES[seg[f"{side}_lane_mark_type"]]
+    assert sum(lane.is_intersection for lane in scene.lanes) == 32
+    kinds = collections.Counter(
+        k for lane in scene.lanes for side in (lane.left_boundary, lane.right_boundary)
+        for _, _, k in side
+    )  # fmt: skip
+    assert kinds == {
+        BoundaryType.NONE: 92,
+        BoundaryType.BROKEN: 33,
+        BoundaryType.SOLID: 13,
+        BoundaryType.DOUBLE_SOLID: 4,
+    }
+    g = build_graph(scene, CFG)
+    real = np.asarray(g.lane_mask)
+    by_id = {lane.id: lane for lane in scene.lanes}
+    # Every piece carries its lane's flags (pieces keep their lane's order: check by count).
+    pieces = [by_id[i] for i in _piece_lane_ids(scene)]
+    np.testing.assert_array_equal(
+        np.asarray(g.lane_intersection)[real], [lane.is_intersection for lane in pieces]
+    )
+    np.testing.assert_array_equal(
+        np.asarray(g.lane_boundary)[real],
+        [[lane.left_boundary[0][2], lane.right_boundary[0][2]] for lane in pieces],
+    )
+    np.testing.assert_array_equal(np.asarray(g.lane_speed_limit), 0.0)  # AV2 has none
+
+
+def _piece_lane_ids(scene) -> list[int]:
+    from hdgt_jax.data import polylines as pl
+
+    lines = pl.batch([lane.centerline for lane in scene.lanes])
+    pieces = pl.split_and_resample_many(lines, CFG.lane_split_m, CFG.lane_points)
+    return [scene.lanes[i].id for i in pieces.owner]
+
+
+def test_scored_tracks_missing_at_the_current_step_are_counted(tmp_path, scene):
+    table = pq.read_table(PARQUET)
+    rows = table.to_pydict()
+    scored = next(
+        t for t, c in zip(rows["track_id"], rows["object_category"], strict=True) if c == 2
+    )
+    keep = [
+        not (t == scored and s == 49)
+        for t, s in zip(rows["track_id"], rows["timestep"], strict=True)
+    ]
+    directory = _copy_scenario(tmp_path / SID, table.filter(pa.array(keep)))
+    changed = av2.read_scenario_dir(str(directory))
+    assert scene.meta["dropped_targets"] == {"scored_not_observed_at_current_step": 0}
+    assert changed.meta["dropped_targets"] == {"scored_not_observed_at_current_step": 1}
+    assert changed.agents.is_target.sum() == 1  # the focal track alone

@@ -22,6 +22,7 @@ from hdgt_jax.types import (
     EDGE_TYPES,
     Agents,
     AgentType,
+    BoundaryType,
     EdgeType,
     Lane,
     Scene,
@@ -420,6 +421,84 @@ def test_left_right_relations_land_on_overlapping_pieces():
     for p, (a0, a1) in spans.items():
         beside = _global_piece(g, p)[0, 1] == 0 and min(a1, 7 + xs[44]) - max(a0, 7) > 1e-6
         assert left_e.mask[p].any() == beside
+
+
+def test_left_right_edges_stay_inside_the_stretch_the_map_states():
+    """Two parallel 100 m lanes that the map calls neighbours along x in [30, 60] only (as a
+    Waymo LaneNeighbor's index ranges do): only pieces meeting that stretch on both lanes
+    are joined; without the span every piece pair beside each other is."""
+    xs = np.linspace(0, 100, 101)
+    right = np.stack([xs, np.zeros_like(xs)], -1)
+    left = np.stack([xs, np.full_like(xs, 3.5)], -1)
+    cfg = dataclasses.replace(ROOMY, lane_split_m=10.0)
+
+    def left_edges(span):
+        spans = {} if span is None else {2: span}
+        lanes = [
+            Lane(id=1, centerline=right, left=(2,), neighbor_spans=spans),
+            Lane(id=2, centerline=left, right=(1,)),
+        ]
+        g = _graph64(_one_lane_scene(lanes), cfg)
+        e = g.edges["lane_left"]
+        x = {p: (_global_piece(g, p)[0, 0], _global_piece(g, p)[-1, 0]) for p in range(20)}
+        return [(x[v], x[int(e.src[v, k])]) for v, k in zip(*np.nonzero(e.mask), strict=True)]
+
+    assert len(left_edges(None)) == 10
+    # The repair pass mirrors the span onto lane 2's right link (tests/test_repair.py).
+    got = left_edges((30.0, 60.0, 30.0, 60.0))
+    assert sorted(piece[0] for piece, _ in got) == pytest.approx([30.0, 40.0, 50.0])
+    for (a0, a1), (b0, b1) in got:
+        assert min(a1, b1) - max(a0, b0) > 0
+    # The neighbour's stretch counts too: lane 2 only from x = 50 on.
+    got = left_edges((30.0, 60.0, 50.0, 100.0))
+    assert [piece[0] for piece, _ in got] == pytest.approx([50.0])
+    # A one-point stretch joins the pieces that hold it.
+    assert len(left_edges((45.0, 45.0, 45.0, 45.0))) == 1
+
+
+def test_lane_pieces_carry_boundaries_speed_limit_and_intersection():
+    xs = np.linspace(0, 60, 61)
+    line = np.stack([xs, np.zeros_like(xs)], -1)
+    lane = Lane(
+        id=1,
+        centerline=line,
+        speed_limit=13.4,
+        is_intersection=True,
+        left_boundary=(
+            (0.0, 25.0, int(BoundaryType.BROKEN)),
+            (25.0, 60.0, int(BoundaryType.SOLID)),
+        ),
+        right_boundary=((40.0, 60.0, int(BoundaryType.ROAD_EDGE)),),
+    )
+    plain = Lane(id=2, centerline=line + [0, 50])
+    cfg = dataclasses.replace(ROOMY, lane_split_m=20.0)
+    g = build_graph(_one_lane_scene([lane, plain]), cfg)
+    n = int(g.lane_mask.sum())
+    assert n == 6
+    # Pieces [0, 20], [20, 40], [40, 60]: middles 10, 30, 50.
+    np.testing.assert_array_equal(
+        g.lane_boundary[:n],
+        [[2, 0], [3, 0], [3, 7], [0, 0], [0, 0], [0, 0]],
+    )
+    np.testing.assert_allclose(g.lane_speed_limit[:n], [13.4] * 3 + [0.0] * 3, rtol=1e-6)
+    np.testing.assert_array_equal(g.lane_intersection[:n], [True] * 3 + [False] * 3)
+    assert not g.lane_intersection[n:].any() and not g.lane_boundary[n:].any()
+
+
+def test_bad_lane_attributes_name_lane_and_field():
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    base = _one_lane_scene([Lane(id=4, centerline=line)])
+    for changes, field, message in (
+        ({"speed_limit": -1.0}, "speed_limit", "finite speed"),
+        ({"speed_limit": float("nan")}, "speed_limit", "finite speed"),
+        ({"is_intersection": 1}, "is_intersection", "expected a bool"),
+        ({"left_boundary": ((0.0, 5.0, 99),)}, "left_boundary", "unknown boundary type id 99"),
+        ({"right_boundary": ((5.0, 1.0, 2),)}, "right_boundary", "start before it ends"),
+        ({"neighbor_spans": {9: (0.0, 1.0, 0.0, 1.0)}}, "neighbor_spans", "not a left or right"),
+    ):
+        lanes = (dataclasses.replace(base.lanes[0], **changes),)
+        with pytest.raises(ValueError, match=f"lanes\\[4\\].{field}.*{message}"):
+            dataclasses.replace(base, lanes=lanes).validate()
 
 
 def test_missing_observed_steps_are_interpolated_and_flagged():

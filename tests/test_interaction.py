@@ -278,18 +278,19 @@ def test_av2_map(av2_scene):
     types = collections.Counter(lane.lane_type for lane in lanes)
     assert types == {LaneType.SURFACE_STREET: 34, LaneType.BIKE_LANE: 37}
     by_id = {lane.id: lane for lane in lanes}
-    # Vehicle RoutingGraph: 33 successors (README), each mirrored as a predecessor; the 14
-    # same-direction neighbours as left/right; bicycle lanes are not in the vehicle graph.
-    assert sum(len(lane.next) for lane in lanes) == 33
-    assert sum(len(lane.prev) for lane in lanes) == 33
+    # The vehicle and bicycle RoutingGraphs merged: 33 vehicle successors (README) and 46
+    # between bicycle lanes, each mirrored as a predecessor; the 14 same-direction
+    # neighbours as left/right.
+    assert sum(len(lane.next) for lane in lanes) == 79
+    assert sum(len(lane.prev) for lane in lanes) == 79
     assert sum(len(lane.left) + len(lane.right) for lane in lanes) == 14
     for lane in lanes:
         for nxt in lane.next:
             assert lane.id in by_id[nxt].prev
         for left in lane.left:
             assert lane.id in by_id[left].right
-        if lane.lane_type == LaneType.BIKE_LANE:
-            assert (lane.left, lane.right, lane.prev, lane.next) == ((), (), (), ())
+        if lane.lane_type == LaneType.BIKE_LANE:  # in the bicycle graph, without neighbours
+            assert (lane.left, lane.right) == ((), ()) and (lane.prev or lane.next)
     signs = collections.Counter(SignType(s.sign_type) for s in av2_scene.signs)
     painted = {
         SignType.LINE_BROKEN_WHITE: 9,

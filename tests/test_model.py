@@ -708,7 +708,14 @@ def test_relative_edges_are_the_source_inputs_encoded_in_the_destination_frame()
             )
         elif source == "lane":
             points = apply_pose(jnp.asarray(graph.lane_points)[src], jnp.asarray(pose)[:, None])
-            args = (graph.lane_type[src], graph.lane_light[src], graph.lane_stop[src])
+            args = (
+                graph.lane_type[src],
+                graph.lane_light[src],
+                graph.lane_stop[src],
+                graph.lane_boundary[src],
+                graph.lane_speed_limit[src],
+                graph.lane_intersection[src],
+            )
             want = encode(LaneEncoder(h), "lane_encoder", points, *args)
         else:
             points = apply_pose(jnp.asarray(graph.sign_points)[src], jnp.asarray(pose)[:, None])

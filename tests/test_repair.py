@@ -111,3 +111,39 @@ def test_repair_fixes_and_counts_each_case_and_the_graph_builds():
     # A clean scene comes back as it was, without a "repaired" entry.
     assert repair_scene(scene) is scene
     build_graph(repaired, CFG).validate()
+
+
+def test_topology_is_completed_both_ways_and_counted():
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    lanes = (
+        Lane(id=1, centerline=line, next=(2,), left=(3,), neighbor_spans={3: (1.0, 4.0, 2.0, 5.0)}),
+        Lane(id=2, centerline=line + [10, 0], prev=(1,)),  # already consistent
+        Lane(id=3, centerline=line + [0, 3.5], prev=(4,)),
+        Lane(id=4, centerline=line + [-10, 3.5]),
+        Lane(id=5, centerline=line + [0, 7.0], right=(3,)),
+    )
+    scene = dataclasses.replace(random_scene(0, num_lanes=0, num_signs=0), lanes=lanes)
+    fixed = repair_scene(scene).validate()
+    by_id = {lane.id: lane for lane in fixed.lanes}
+    assert by_id[2].prev == (1,)  # nothing added twice
+    assert by_id[4].next == (3,)
+    assert by_id[3].right == (1,) and by_id[3].left == (5,)
+    # The span is mirrored: along lane 3 first, then along lane 1.
+    assert by_id[3].neighbor_spans == {1: (2.0, 5.0, 1.0, 4.0)}
+    assert by_id[1].neighbor_spans == {3: (1.0, 4.0, 2.0, 5.0)}
+    assert fixed.meta["added"] == {"lane_next": 1, "lane_right": 1, "lane_left": 1}
+    assert "repaired" not in fixed.meta
+    # A consistent map is left as it is.
+    assert repair_scene(fixed) is fixed
+
+
+def test_dropped_lanes_leave_no_neighbour_span():
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    lanes = (
+        Lane(id=1, centerline=line, left=(2,), neighbor_spans={2: (0.0, 10.0, 0.0, 10.0)}),
+        Lane(id=2, centerline=np.zeros((3, 2)) + 5.0),  # zero length: dropped
+    )
+    scene = dataclasses.replace(random_scene(0, num_lanes=0, num_signs=0), lanes=lanes)
+    fixed = repair_scene(scene).validate()
+    assert [lane.id for lane in fixed.lanes] == [1]
+    assert fixed.lanes[0].left == () and dict(fixed.lanes[0].neighbor_spans) == {}

@@ -40,6 +40,7 @@ from hdgt_jax.types import (
     INPUT_GROUPS,
     NOT_INPUTS,
     AgentType,
+    BoundaryType,
     EdgeSet,
     EdgeType,
     InputGroup,
@@ -187,6 +188,7 @@ _ID_COUNTS = {
     "agent_type": len(AgentType),
     "lane_type": len(LaneType),
     "lane_light": len(LightState),
+    "lane_boundary": len(BoundaryType),
     "sign_type": len(SignType),
 }
 

@@ -311,7 +311,8 @@ def test_schema_skips_unknown_fields_and_reads_packed_or_not():
 # ----------------------------------------------------------------------------------------
 
 # Raw counts from the fixture README; loaded counts measured (agents: tracks observed in the
-# history; one lane and one road line of scenario a have a single point).
+# history; one lane and one road line of scenario a have a single point; the map attributes
+# not read, ``unused_*``, are checked against the proto in test_waymo_map.py).
 EXPECTED = {
     AV2: dict(
         tracks=54,
@@ -322,7 +323,7 @@ EXPECTED = {
         lanes=71,
         raw_features={"lane": 71, "road_line": 37, "crosswalk": 6, "road_edge": 2},
         signs=45,
-        dropped_map={},
+        dropped_map={"unused_map_z": 116, "unused_neighbor_boundaries": 14},
     ),
     REAL_A: dict(
         tracks=83,
@@ -340,7 +341,14 @@ EXPECTED = {
             "speed_bump": 3,
         },
         signs=101,
-        dropped_map={"lane_too_few_points": 1, "road_line_too_few_points": 1},
+        dropped_map={
+            "lane_too_few_points": 1,
+            "road_line_too_few_points": 1,
+            "unused_map_z": 301,
+            "unused_neighbor_boundaries": 458,
+            "unused_signal_stop_points": 132,
+            "unused_future_signal_states": 960,
+        },
     ),
     REAL_B: dict(
         tracks=257,
@@ -358,7 +366,7 @@ EXPECTED = {
             "stop_sign": 4,
         },
         signs=101,
-        dropped_map={},
+        dropped_map={"unused_map_z": 215, "unused_neighbor_boundaries": 119},
     ),
 }
 

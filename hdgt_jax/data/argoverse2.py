@@ -24,8 +24,9 @@ Agents (one per track, ordered by id):
     riderless_bicycle 1.7 x 0.6 and static / background 1 x 1 m; a 12 x 2.55 m city bus,
     bicycle and motorcycle sizes for the types the fixture lacks).
   * Targets: the focal track (``focal_track_id``, category 3; it must be valid at the
-    current step 49) and the scored tracks (category 2) valid at step 49. Training uses
-    both; the single-agent benchmark metrics and the submission take the focal track alone.
+    current step 49) and the scored tracks (category 2) valid at step 49 (those that are
+    not are counted in ``meta["dropped_targets"]``). Training uses both; the single-agent
+    benchmark metrics and the submission take the focal track alone.
   * Heading wrapped to [-pi, pi); velocities from the file (m/s).
 
 Map (``read_map``; parsed once per process and path):
@@ -35,8 +36,12 @@ Map (``read_map``; parsed once per process and path):
     points; lanes longer than 18 m get one point per 2 m instead (``CENTERLINE_SPACING_M``)
     so that long curved lanes keep their shape when the graph builder cuts them at 20 m.
     A one-point boundary pivots as in av2 (midpoints of that point and the other boundary).
-  * lane_type VEHICLE, BUS -> SURFACE_STREET; BIKE -> BIKE_LANE. successors -> next,
-    predecessors -> prev. left/right_neighbor_id -> left/right only for same-direction
+  * lane_type VEHICLE, BUS -> SURFACE_STREET; BIKE -> BIKE_LANE. ``is_intersection`` ->
+    ``Lane.is_intersection``; ``left/right_lane_mark_type`` -> ``left/right_boundary`` over
+    the whole lane (``BOUNDARY_TYPES``). AV2 has no speed limits. successors -> next,
+    predecessors -> prev; the predecessors that only the successors state (av2's map API
+    treats predecessors as implicit) are added by ``repair_scene`` and counted in
+    ``meta["added"]["lane_prev"]``. left/right_neighbor_id -> left/right only for same-direction
     neighbours: the shared boundary appears in the same order in both lanes (an
     opposite-direction neighbour shares it reversed, DATA_FORMATS 3.3); when the two lanes
     share no boundary exactly, the sign of the dot product of their start-to-end
@@ -53,7 +58,9 @@ Signs:
     first (a closed outline as an open polyline); id = AV2 area id.
 
 ``scene.meta`` keys beyond ``num_dropped_agents`` / ``dropped``:
-  scenario_id (str), city (str), focal_track_id (int id), scored_track_ids (int ids of
+  dropped_targets ({"scored_not_observed_at_current_step": scored tracks that cannot be
+  targets}), added / repaired (``repair_scene``'s counts), scenario_id (str), city (str),
+  focal_track_id (int id), scored_track_ids (int ids of
   every category-2 track, valid or not), track_names ({str(int id): original track_id}
   for every agent whose id is not its own string, at least ``AV``; the submission needs
   the original), object_types ({object_type: tracks}), track_categories ({"fragment",
@@ -92,7 +99,7 @@ import pyarrow.parquet as pq
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Agents, AgentType, Lane, LaneType, Scene, Sign, SignType
+from hdgt_jax.types import Agents, AgentType, BoundaryType, Lane, LaneType, Scene, Sign, SignType
 
 DT = 0.1
 NUM_HISTORY = 50
@@ -101,7 +108,7 @@ NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 CURRENT_STEP = NUM_HISTORY - 1
 SPLITS = ("train", "val", "test")
 # Bump when the scenes built from the same files change (describe() feeds the cache key).
-LOADER_VERSION = 1
+LOADER_VERSION = 2  # 2: is_intersection, mark types as boundaries, dropped_targets
 
 AGENT_TYPES: Mapping[str, AgentType] = {
     "vehicle": AgentType.VEHICLE,
@@ -154,6 +161,26 @@ MARK_TYPES: Mapping[str, SignType | None] = {
     "NONE": None,
     "UNKNOWN": None,
 }
+# Mark type -> the lane side's ``BoundaryType`` (SOLID_DASH: solid on the lane's own side,
+# DASH_SOLID the reverse; both MIXED). NONE: AV2 states that no line is painted.
+BOUNDARY_TYPES: Mapping[str, BoundaryType] = {
+    "DASHED_WHITE": BoundaryType.BROKEN,
+    "DASHED_YELLOW": BoundaryType.BROKEN,
+    "SOLID_WHITE": BoundaryType.SOLID,
+    "SOLID_YELLOW": BoundaryType.SOLID,
+    "SOLID_BLUE": BoundaryType.SOLID,
+    "DOUBLE_SOLID_WHITE": BoundaryType.DOUBLE_SOLID,
+    "DOUBLE_SOLID_YELLOW": BoundaryType.DOUBLE_SOLID,
+    "DOUBLE_DASH_WHITE": BoundaryType.DOUBLE_BROKEN,
+    "DOUBLE_DASH_YELLOW": BoundaryType.DOUBLE_BROKEN,
+    "DASH_SOLID_WHITE": BoundaryType.MIXED,
+    "DASH_SOLID_YELLOW": BoundaryType.MIXED,
+    "SOLID_DASH_WHITE": BoundaryType.MIXED,
+    "SOLID_DASH_YELLOW": BoundaryType.MIXED,
+    "NONE": BoundaryType.NONE,
+    "UNKNOWN": BoundaryType.UNKNOWN,
+}
+assert set(BOUNDARY_TYPES) == set(MARK_TYPES)
 CENTERLINE_MIN_POINTS = 10  # av2's NUM_CENTERLINE_INTERP_PTS
 CENTERLINE_SPACING_M = 2.0
 # Boundaries count as the same line when their points agree to this many decimals (1 mm).
@@ -337,6 +364,8 @@ def read_scenario(parquet_path: str, map_path: str) -> Scene:
         )
     scored = categories == 2
     is_target = focal | (scored & valid[:, CURRENT_STEP])
+    # Scored tracks that are not observed at step 49 cannot be targets (no reference pose).
+    unscorable = int((scored & ~valid[:, CURRENT_STEP]).sum())
     is_ego = (names == EGO_TRACK_ID) & valid[:, CURRENT_STEP]
 
     order = np.argsort(ids, kind="stable")
@@ -356,6 +385,7 @@ def read_scenario(parquet_path: str, map_path: str) -> Scene:
     meta = {
         "num_dropped_agents": 0,
         "dropped": {},
+        "dropped_targets": {"scored_not_observed_at_current_step": unscorable},
         "scenario_id": scenario_id,
         "city": city,
         "focal_track_id": int(ids[focal][0]),
@@ -558,6 +588,23 @@ def _parse_lanes(path: str, raw: Mapping) -> tuple[list[dict], dict[str, int]]:
                 topo[side] = (other,)
             else:
                 opposite += 1
+        is_intersection = _field(path, kind, seg, "is_intersection")
+        if not isinstance(is_intersection, bool):
+            raise ValueError(
+                f"{path}: lane segment {rid}: field 'is_intersection': expected true or false, "
+                f"got {is_intersection!r}"
+            )
+        length = float(pl.arc_length(centerlines[rid])[-1])
+        sides = {}
+        for side in ("left", "right"):
+            key = f"{side}_lane_mark_type"
+            mark = _field(path, kind, seg, key)
+            if mark not in BOUNDARY_TYPES:
+                raise ValueError(
+                    f"{path}: lane segment {rid}: field {key!r}: unknown value {mark!r}; "
+                    f"known: {sorted(BOUNDARY_TYPES)}"
+                )
+            sides[f"{side}_boundary"] = ((0.0, length, int(BOUNDARY_TYPES[mark])),)
         parsed.append(
             {
                 "seg": seg,
@@ -566,6 +613,8 @@ def _parse_lanes(path: str, raw: Mapping) -> tuple[list[dict], dict[str, int]]:
                     id=rid,
                     centerline=centerlines[rid],
                     lane_type=int(LANE_TYPES[lane_type]),
+                    is_intersection=is_intersection,
+                    **sides,
                     **topo,
                 ),
             }

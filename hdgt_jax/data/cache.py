@@ -37,8 +37,9 @@ if TYPE_CHECKING:
     from hdgt_jax.data.pipeline import SceneSource
 
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
-# read as new ones.
-CACHE_FORMAT_VERSION = 7
+# read as new ones. 8: lanes carry boundary types, speed limit and intersection flag; left /
+# right lane edges stay inside the stretch the map states; topology completed both ways.
+CACHE_FORMAT_VERSION = 8
 MANIFEST = "manifest.json"
 
 

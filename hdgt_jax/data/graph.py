@@ -276,7 +276,16 @@ def _lane_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
         links = np.array(
             [(i, row[j]) for i, lane in enumerate(lanes) for j in getattr(lane, attr)], np.int64
         ).reshape(-1, 2)
-        adjacency[rel] = _pairs(*_overlapping_pieces(pieces, lines, links), n)
+        # The stretch of both lanes where the map says they are neighbours (NaN: anywhere).
+        spans = np.array(
+            [
+                lane.neighbor_spans.get(j, _NO_SPAN) if lane.neighbor_spans else _NO_SPAN
+                for lane in lanes
+                for j in getattr(lane, attr)
+            ],
+            np.float64,
+        ).reshape(-1, 4)
+        adjacency[rel] = _pairs(*_overlapping_pieces(pieces, lines, links, spans), n)
     ref = pieces.reference
     points = geometry.to_local(pieces.points, ref[:, None])
     h = scene.num_history
@@ -290,6 +299,11 @@ def _lane_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
         "type": np.array([lane.lane_type for lane in lanes], np.int32).reshape(-1)[owner],
         "light": light[owner],
         "stop": np.array([lane.stop_controlled for lane in lanes], bool).reshape(-1)[owner],
+        "boundary": _piece_boundaries(lanes, pieces),
+        "speed_limit": np.array([lane.speed_limit for lane in lanes], np.float64).reshape(-1)[
+            owner
+        ],
+        "intersection": np.array([lane.is_intersection for lane in lanes], bool).reshape(-1)[owner],
         "ref": ref,
         "adjacency": adjacency,
         "lane_id": np.array([lane.id for lane in lanes], np.int64).reshape(-1)[owner],
@@ -303,13 +317,53 @@ def _pairs(dst: np.ndarray, src: np.ndarray, n: int) -> np.ndarray:
     return np.stack([code // n, code % n], axis=-1).reshape(-1, 2)
 
 
+def _piece_boundaries(lanes, pieces: pl.PieceBatch) -> np.ndarray:
+    """int32 [n, 2]: the ``BoundaryType`` of the left and right boundary stretch of each
+    piece's lane that holds the piece's middle (arc length), the first such stretch where
+    several do; ``UNKNOWN`` (0) where none does."""
+    n = len(pieces.owner)
+    out = np.zeros((n, 2), np.int32)
+    mid = (pieces.start + pieces.end) / 2.0
+    for side, attr in enumerate(("left_boundary", "right_boundary")):
+        stretches = [getattr(lane, attr) for lane in lanes]
+        count = np.array([len(x) for x in stretches], np.int64).reshape(-1)
+        if not count.sum():
+            continue
+        flat = np.array([x for lane in stretches for x in lane], np.float64).reshape(-1, 3)
+        first = np.cumsum(count) - count
+        piece, k = pl.ragged_index(count[pieces.owner])  # every stretch of each piece's lane
+        at = first[pieces.owner[piece]] + k
+        holds = (flat[at, 0] - 1e-6 <= mid[piece]) & (mid[piece] <= flat[at, 1] + 1e-6)
+        # The first holding stretch per piece (pairs come piece by piece, stretches in order).
+        piece, at = piece[holds], at[holds]
+        piece, first_of = np.unique(piece, return_index=True)
+        out[piece, side] = flat[at[first_of], 2].astype(np.int32)
+    return out
+
+
+# A left / right link without a stated stretch.
+_NO_SPAN = (np.nan, np.nan, np.nan, np.nan)
+
+
+def _meets(lo: np.ndarray, hi: np.ndarray, span_lo: np.ndarray, span_hi: np.ndarray):
+    """Whether the intervals ``[lo, hi]`` overlap ``[span_lo, span_hi]`` by more than 1 um,
+    or hold it where the span is (within 1 um) a single point; True where the span is NaN."""
+    overlap = np.minimum(hi, span_hi) - np.maximum(lo, span_lo) > 1e-6
+    point = (span_hi - span_lo <= 1e-6) & (lo - 1e-6 <= span_lo) & (span_lo <= hi + 1e-6)
+    return np.isnan(span_lo) | overlap | point
+
+
 def _overlapping_pieces(
-    pieces: pl.PieceBatch, lines: pl.PolylineBatch, links: np.ndarray
+    pieces: pl.PieceBatch, lines: pl.PolylineBatch, links: np.ndarray, spans: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """The (piece, neighbour piece) pairs that overlap, over all ``links [P, 2]`` (lane,
     neighbour lane; polylines of the lane batch ``lines``): the arc-length span of a piece's end
     points projected onto the neighbour meets the neighbour piece's span (no overlap where
-    the piece lies beyond the neighbour's ends). Returns the piece indices of both ends."""
+    the piece lies beyond the neighbour's ends). Where the map states the stretch of both
+    lanes along which they are neighbours (``spans [P, 4]``: start, end along the lane, then
+    along the neighbour, metres; NaN where it states none), the piece must also meet its
+    lane's stretch and the neighbour piece the neighbour's. Returns the piece indices of both
+    ends."""
     first = pieces.first_piece
     lane, other = links[:, 0], links[:, 1]
     link, k = pl.ragged_index(pieces.num_pieces[lane])
@@ -321,6 +375,9 @@ def _overlapping_pieces(
     e, j = pl.ragged_index(pieces.num_pieces[other[link]])
     near = first[other[link]][e] + j  # every piece of the neighbour, per piece e
     overlap = np.minimum(hi[e], pieces.end[near]) - np.maximum(lo[e], pieces.start[near]) > 1e-6
+    span = spans[link][e]
+    overlap &= _meets(pieces.start[piece][e], pieces.end[piece][e], span[:, 0], span[:, 1])
+    overlap &= _meets(pieces.start[near], pieces.end[near], span[:, 2], span[:, 3])
     return piece[e][overlap], near[overlap]
 
 
@@ -562,6 +619,9 @@ def _assemble(
         lane_type=_pad(lanes["type"], l_, np.int32),
         lane_light=_pad(lanes["light"], l_, np.int32),
         lane_stop=_pad(lanes["stop"], l_, bool),
+        lane_boundary=_pad(lanes["boundary"], l_, np.int32),
+        lane_speed_limit=_pad(lanes["speed_limit"], l_, f32),
+        lane_intersection=_pad(lanes["intersection"], l_, bool),
         lane_mask=_pad(np.ones(len(lanes["ref"]), bool), l_, bool),
         lane_ref=_pad(lanes["ref"], l_, f32),
         sign_points=_pad(signs["points"], s, f32),

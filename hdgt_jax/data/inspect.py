@@ -11,8 +11,10 @@ holding ``scenario_<id>.parquet`` and ``log_map_archive_*.json``; for interactio
 directory in the challenge layout, or a track CSV together with ``--map``.
 
 Each line holds scene_id, num_agents, num_targets, num_lanes (pieces after splitting),
-num_signs, edges per type, truncation counts per kind and num_dropped_agents (tracks the
-loader read but did not turn into agents). ``--plot`` takes a ``.png`` path (the first scene)
+num_signs, edges per type, truncation counts per kind, num_dropped_agents (tracks the
+loader read but did not turn into agents) and what the loader ``added`` (e.g. Argoverse 2
+predecessor links rebuilt from the successors), ``repaired`` and ``dropped`` ({reason:
+count} each; ``loader_counts``). ``--plot`` takes a ``.png`` path (the first scene)
 or a directory (one PNG per scene).
 
 ``--config configs/X.py`` builds the graphs with that config's padding (instead of the
@@ -76,11 +78,31 @@ def inspect_scenes(scenes: Iterable[Scene], cfg: GraphConfig, out=None):
             "scene_id": scene.scene_id,
             **graph_summary(graph),
             "num_dropped_agents": int(scene.meta.get("num_dropped_agents", 0)),
-            "repaired": dict(scene.meta.get("repaired", {})),
+            **loader_counts(scene.meta),
         }
         out.write(json.dumps(row) + "\n")
         built.append((scene, graph))
     return built
+
+
+def loader_counts(meta) -> dict[str, dict[str, int]]:
+    """What the loader added, repaired and dropped, from a scene's meta: ``added`` and
+    ``repaired`` as the loader counted them ({reason: count}); ``dropped`` merges every
+    ``{reason: count}`` dict of a meta key that names a drop (``dropped``, ``dropped_*``,
+    ``*_dropped``) as ``"<key>/<reason>"``, nonzero counts only."""
+    dropped = {}
+    for key, value in meta.items():
+        if not (key == "dropped" or key.startswith("dropped_") or key.endswith("_dropped")):
+            continue
+        if isinstance(value, dict):
+            for reason, n in value.items():
+                if isinstance(n, int) and n:
+                    dropped[f"{key}/{reason}"] = n
+    return {
+        "added": {k: int(v) for k, v in meta.get("added", {}).items() if v},
+        "repaired": {k: int(v) for k, v in meta.get("repaired", {}).items() if v},
+        "dropped": dropped,
+    }
 
 
 def _file_scenes(args) -> tuple[Iterator[Scene], int, int]:

@@ -289,7 +289,8 @@ def build_scene(entry: Entry) -> Scene:
             f"scenario {entry.scenario!r} ({entry.csv}): no map file: expected {entry.map}; "
             "put its Lanelet2 .osm there (or pass map_path=)"
         )
-    lanes, signs, map_dropped = lanelet_map.load_map(entry.map)
+    map_data = lanelet_map.load_map(entry.map)
+    lanes, signs, map_dropped = map_data
     ego = None if agents.is_ego is None or not agents.is_ego.any() else agents.is_ego
     meta = {
         "num_dropped_agents": 0,
@@ -303,6 +304,7 @@ def build_scene(entry: Entry) -> Scene:
         "csv_file": os.path.basename(entry.csv),
         "map_file": os.path.basename(entry.map),
         "map_dropped": dict(map_dropped),
+        "map_used": dict(map_data.used),
     }
     if entry.layout == "case":
         scene_id = f"{entry.scenario}/{entry.key}"

@@ -12,15 +12,23 @@ dataset loaders call ``repair_scene`` first and count every repair in
   as for pedestrians).
 - ``self_relation``: a lane named as its own successor, predecessor or neighbour loses that
   entry.
+
+and then completes the lane topology where a format stores both directions of a relation
+(``complete_topology``): B in A.next implies A in B.prev and the reverse, B in A.left implies
+A in B.right and the reverse (a neighbour span is mirrored with it). Argoverse 2 stores
+predecessors that often miss a link its successors state (av2's own map API rebuilds them
+from the successors). The links added are counted in ``scene.meta["added"]`` ({"lane_prev",
+"lane_next", "lane_left", "lane_right": count}).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
-from hdgt_jax.types import Scene, num_distinct_points
+from hdgt_jax.types import Lane, Scene, num_distinct_points
 
 _RELATIONS = ("left", "right", "prev", "next")
 
@@ -46,7 +54,12 @@ def repair_scene(scene: Scene) -> Scene:
             count("self_relation", sum(i == lane.id for i in ids))
             if kept != tuple(ids):
                 changes[rel] = kept
+        if changes and lane.neighbor_spans:
+            changes["neighbor_spans"] = {
+                k: v for k, v in lane.neighbor_spans.items() if k != lane.id and k not in zero
+            }
         lanes.append(dataclasses.replace(lane, **changes) if changes else lane)
+    lanes, added = complete_topology(lanes)
     signs = tuple(
         s for s in scene.signs if not (s.is_polygon and num_distinct_points(s.points) < 3)
     )
@@ -59,13 +72,16 @@ def repair_scene(scene: Scene) -> Scene:
         count("negative_size", int(negative.sum()))
         if negative.any():
             sizes[name] = np.where(negative, 0.0, values)
-    if not counts:
+    if not counts and not any(added.values()):
         return scene
     meta = dict(scene.meta)
-    repaired = dict(meta.get("repaired", {}))
-    for reason, n in counts.items():
-        repaired[reason] = repaired.get(reason, 0) + n
-    meta["repaired"] = repaired
+    for key, new_counts in (("repaired", counts), ("added", added)):
+        total = dict(meta.get(key, {}))
+        for reason, n in new_counts.items():
+            if n:
+                total[reason] = total.get(reason, 0) + n
+        if total:
+            meta[key] = total
     return dataclasses.replace(
         scene,
         agents=dataclasses.replace(agents, **sizes) if sizes else agents,
@@ -73,6 +89,43 @@ def repair_scene(scene: Scene) -> Scene:
         signs=signs,
         meta=meta,
     )
+
+
+# relation -> (its reverse, the name the added links are counted under)
+_REVERSE = {"next": "prev", "prev": "next", "left": "right", "right": "left"}
+
+
+def complete_topology(lanes: Sequence[Lane]) -> tuple[list[Lane], dict[str, int]]:
+    """The lanes with every relation's reverse added (see the module docstring), and the
+    count of links added per reverse relation ``{"lane_prev": n, ...}``. Added ids go after
+    the stored ones, in lane order; a neighbour span is mirrored onto the added link."""
+    by_id = {lane.id: i for i, lane in enumerate(lanes)}
+    have = [{rel: set(getattr(lane, rel)) for rel in _RELATIONS} for lane in lanes]
+    extra: list[dict[str, list[int]]] = [{} for _ in lanes]
+    spans: list[dict[int, tuple]] = [{} for _ in lanes]
+    added = {f"lane_{rel}": 0 for rel in ("prev", "next", "left", "right")}
+    for lane in lanes:
+        for rel, reverse in _REVERSE.items():
+            for other in getattr(lane, rel):
+                j = by_id.get(other)
+                if j is None or lane.id in have[j][reverse]:
+                    continue
+                have[j][reverse].add(lane.id)
+                extra[j].setdefault(reverse, []).append(lane.id)
+                added[f"lane_{reverse}"] += 1
+                span = lane.neighbor_spans.get(other) if lane.neighbor_spans else None
+                if span is not None and lane.id not in lanes[j].neighbor_spans:
+                    spans[j][lane.id] = (span[2], span[3], span[0], span[1])
+    out = []
+    for lane, more, mirrored in zip(lanes, extra, spans, strict=True):
+        if not more:
+            out.append(lane)
+            continue
+        changes: dict = {rel: tuple(getattr(lane, rel)) + tuple(ids) for rel, ids in more.items()}
+        if mirrored:
+            changes["neighbor_spans"] = {**lane.neighbor_spans, **mirrored}
+        out.append(dataclasses.replace(lane, **changes))
+    return out, added
 
 
 def is_zero_length(points: np.ndarray) -> bool:

@@ -17,15 +17,38 @@ Scene conventions (beyond ``hdgt_jax.types``):
   values): position, velocity, heading, length and width are 0 at invalid steps. Headings are
   wrapped to [-pi, pi). ``is_target`` = ``tracks_to_predict``, ``is_ego`` = ``sdc_track_index``
   (False everywhere if the SDC is not valid at the current step).
-* Lanes: ``LaneCenter`` polylines; prev / next = entry / exit lanes, left / right = the
-  same-direction neighbours' feature ids; ``light`` = the lane's state in
-  ``dynamic_map_states[0..current]`` (UNKNOWN when absent); ``stop_controlled`` = named by a
-  ``StopSign``. Dangling references are dropped and counted.
+* Lanes: ``LaneCenter`` polylines (x, y of every polyline point, in order: point i of the
+  centerline is ``polyline[i]``, which the index fields below refer to); prev / next = entry /
+  exit lanes, left / right = the same-direction neighbours' feature ids; ``light`` = the lane's
+  state in ``dynamic_map_states[0..current]`` (UNKNOWN when absent); ``stop_controlled`` =
+  named by a ``StopSign``; ``speed_limit`` = ``speed_limit_mph`` * 0.44704 (m/s, 0 when unset);
+  ``is_intersection`` = ``interpolating`` (Waymo: the lane interpolates between two other
+  lanes, i.e. a connecting lane such as those inside an intersection; the closest the format
+  comes to an intersection flag). ``neighbor_spans[n]`` = the ``LaneNeighbor``'s
+  ``self_start/end_index`` and ``neighbor_start/end_index`` as arc length (m, from the first
+  point) along this lane's and the neighbour's centerline; a neighbour listed twice (disjoint
+  stretches) gets the span that covers both. ``left_boundary`` / ``right_boundary`` = the
+  ``left/right_boundaries`` segments (``lane_start/end_index`` as arc length), typed by
+  ``_BOUNDARY_TYPES``, or ``ROAD_EDGE`` where ``boundary_feature_id`` is a ``RoadEdge``
+  (LaneCenter has no separate road-edge field: Waymo points the same segments at road lines or
+  road edges and sets ``TYPE_UNKNOWN`` for the latter). Indices outside a polyline are
+  clipped to its ends and counted. Dangling references are dropped and counted.
 * Signs: crosswalk, speed bump and driveway polygons (a repeated closing point dropped); a stop
   sign becomes a ``STOP_SIGN_SIZE_M`` square around its position; road lines -> ``LINE_*``;
   road edges -> ``ROAD_EDGE`` (boundary, unknown) / ``ROAD_EDGE_MEDIAN``. Polylines with fewer
   than 2 distinct points and polygons with fewer than 3 are dropped and counted.
   Ids are the map feature ids (unique in a scenario).
+
+Map attributes (map.proto, scenario.proto ``DynamicMapState``) read: ``MapFeature.id``;
+``LaneCenter`` speed_limit_mph, type, interpolating, polyline, entry_lanes, exit_lanes,
+left/right_neighbors (feature_id and the four indices), left/right_boundaries (all four
+fields); ``RoadLine`` / ``RoadEdge`` type, polyline; ``StopSign`` lane, position;
+``Crosswalk`` / ``SpeedBump`` / ``Driveway`` polygon; ``MapPoint`` x, y;
+``TrafficSignalLaneState`` lane, state (steps 0..current). Not read, counted in
+``dropped_map``: ``MapPoint.z`` (the Scene is 2-D), ``LaneNeighbor.boundaries`` (the lines
+between a lane and that neighbour; mostly the lane's own left/right_boundaries again, else
+``boundary_feature_id 0`` / ``TYPE_UNKNOWN``), ``TrafficSignalLaneState.stop_point``, and the
+lane states after the current step (the future).
 
 ``Scene.meta`` keys:
   scenario_id (str), num_dropped_agents (int), dropped ({reason: count}; reasons
@@ -34,9 +57,23 @@ Scene conventions (beyond ``hdgt_jax.types``):
   ``Scenario.tracks_to_predict``, in its order: the objects a challenge submission must
   predict, ``waymo_submission.py``), difficulty ({str(track id): DifficultyLevel} of the
   tracks to predict), objects_of_interest (track ids), has_future (False for history-only test
-  records), dropped_map ({reason: count} of map features not turned into lanes / signs),
-  dropped_references ({relation: count} of references to absent lanes: prev, next, left,
-  right, light, stop_sign).
+  records), dropped_map ({reason: count}, only reasons that occur), dropped_references
+  ({relation: count} of references to absent lanes: prev, next, left, right, light,
+  stop_sign).
+
+  ``dropped_map`` reasons: map features not turned into lanes / signs
+  (``<kind>_too_few_points``, ``stop_sign_without_position``, ``feature_without_data``);
+  map attributes not read (``unused_map_z``: features with a point of nonzero z;
+  ``unused_neighbor_boundaries``: ``LaneNeighbor.boundaries`` segments of the kept lanes;
+  ``unused_signal_stop_points``: lane states of steps 0..current with a ``stop_point``;
+  ``unused_future_signal_states``: lane states after the current step); and values the
+  conversion had to fix (``neighbor_index_clipped`` / ``boundary_index_clipped``: polyline
+  indices outside the polyline, clipped; ``neighbor_span_reversed`` / ``boundary_reversed``:
+  a start index after the end index, swapped; ``neighbor_span_merged``: a neighbour listed
+  again by the same lane, spans merged; ``boundary_feature_unknown``: a boundary segment whose
+  ``boundary_feature_id`` is neither a road line nor a road edge, typed by its
+  ``boundary_type``; ``lane_bad_speed_limit``: a negative or non-finite speed limit, read as
+  0).
 """
 
 from __future__ import annotations
@@ -54,9 +91,20 @@ import numpy as np
 
 from hdgt_jax.data import tfrecord
 from hdgt_jax.data import waymo_proto as wp
+from hdgt_jax.data.polylines import arc_length
 from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Agents, AgentType, Lane, LaneType, LightState, Scene, Sign, SignType
+from hdgt_jax.types import (
+    Agents,
+    AgentType,
+    BoundaryType,
+    Lane,
+    LaneType,
+    LightState,
+    Scene,
+    Sign,
+    SignType,
+)
 
 DT = 0.1
 NUM_HISTORY = 11
@@ -66,7 +114,10 @@ NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 STOP_SIGN_SIZE_M = 1.0  # side of the square polygon that stands for a stop sign
 # Bump when the conversion changes, so preprocessing caches of older scenes are not reused.
 # 2: meta gained scenario_id and tracks_to_predict (read by the challenge submission).
-LOADER_VERSION = 2
+# 3: lanes gained speed_limit, is_intersection, left/right_boundary and neighbor_spans;
+#    dropped_map counts the map attributes not read.
+LOADER_VERSION = 3
+MPH_TO_MPS = 0.44704  # exact: 1 mile = 1609.344 m, 1 h = 3600 s
 
 SPLIT_DIRS = {"train": "training", "val": "validation", "test": "testing"}
 FILE_PATTERN = "*.tfrecord*"
@@ -88,6 +139,22 @@ _ROAD_LINE_TYPES = {
     wp.RoadLine.TYPE_SOLID_SINGLE_YELLOW: SignType.LINE_SOLID_YELLOW,
     wp.RoadLine.TYPE_SOLID_DOUBLE_YELLOW: SignType.LINE_DOUBLE_YELLOW,
     wp.RoadLine.TYPE_PASSING_DOUBLE_YELLOW: SignType.LINE_DOUBLE_YELLOW,
+}
+# The RoadLine.RoadLineType of a lane's BoundarySegment -> the BoundaryType of its stretch.
+# White and yellow are not told apart (the colour stays on the road-line sign); a passing
+# double yellow is a solid and a broken line side by side. A segment whose
+# boundary_feature_id names a RoadEdge is BoundaryType.ROAD_EDGE instead, whatever its type
+# (Waymo gives TYPE_UNKNOWN there).
+_BOUNDARY_TYPES = {
+    wp.RoadLine.TYPE_UNKNOWN: BoundaryType.UNKNOWN,
+    wp.RoadLine.TYPE_BROKEN_SINGLE_WHITE: BoundaryType.BROKEN,
+    wp.RoadLine.TYPE_BROKEN_SINGLE_YELLOW: BoundaryType.BROKEN,
+    wp.RoadLine.TYPE_SOLID_SINGLE_WHITE: BoundaryType.SOLID,
+    wp.RoadLine.TYPE_SOLID_SINGLE_YELLOW: BoundaryType.SOLID,
+    wp.RoadLine.TYPE_SOLID_DOUBLE_WHITE: BoundaryType.DOUBLE_SOLID,
+    wp.RoadLine.TYPE_SOLID_DOUBLE_YELLOW: BoundaryType.DOUBLE_SOLID,
+    wp.RoadLine.TYPE_BROKEN_DOUBLE_YELLOW: BoundaryType.DOUBLE_BROKEN,
+    wp.RoadLine.TYPE_PASSING_DOUBLE_YELLOW: BoundaryType.MIXED,
 }
 _ROAD_EDGE_TYPES = {
     wp.RoadEdge.TYPE_UNKNOWN: SignType.ROAD_EDGE,
@@ -287,7 +354,13 @@ def _agents(scenario: Any, num_steps: int, path: str, record: int) -> tuple[Agen
 
 
 def _points(points: Any) -> np.ndarray:
+    """x, y of every ``MapPoint``, in order (none dropped or merged, so point i is the proto's
+    point i, which the lane index fields refer to)."""
     return np.array([(p.x, p.y) for p in points], np.float64).reshape(-1, 2)
+
+
+def _has_z(points: Any) -> bool:
+    return any(p.z for p in points)
 
 
 def _num_distinct(points: np.ndarray) -> int:
@@ -301,13 +374,17 @@ def _open_polygon(points: np.ndarray) -> np.ndarray:
     return points
 
 
-def _lights(scenario: Any) -> dict[int, np.ndarray]:
-    """lane id -> int32 [NUM_HISTORY] ``LightState`` over the observed steps."""
+def _lights(scenario: Any, dropped: collections.Counter) -> dict[int, np.ndarray]:
+    """lane id -> int32 [NUM_HISTORY] ``LightState`` over the observed steps; counts the stop
+    points and the future lane states (not read) in ``dropped``."""
     lights: dict[int, np.ndarray] = {}
     for step, dynamic in enumerate(scenario.dynamic_map_states[:NUM_HISTORY]):
         for state in dynamic.lane_states:
             light = lights.setdefault(int(state.lane), np.zeros(NUM_HISTORY, np.int32))
             light[step] = int(state.state)
+            dropped["unused_signal_stop_points"] += state.HasField("stop_point")
+    for dynamic in scenario.dynamic_map_states[NUM_HISTORY:]:
+        dropped["unused_future_signal_states"] += len(dynamic.lane_states)
     return lights
 
 
@@ -315,6 +392,8 @@ def _map(scenario: Any, path: str, record: int) -> tuple[list[Lane], list[Sign],
     dropped: collections.Counter = collections.Counter()
     raw_lanes, signs, stop_lanes = [], [], set()
     sign_ids: set[int] = set()
+    line_ids: set[int] = set()  # every road line / road edge feature, kept as a sign or not
+    edge_ids: set[int] = set()
 
     def add_sign(feature_id: int, points: np.ndarray, sign_type: SignType, kind: str) -> None:
         if _num_distinct(points) < (3 if sign_type.is_polygon else 2):
@@ -330,25 +409,32 @@ def _map(scenario: Any, path: str, record: int) -> tuple[list[Lane], list[Sign],
         fid = int(feature.id)
         if kind == "lane":
             points = _points(feature.lane.polyline)
+            dropped["unused_map_z"] += _has_z(feature.lane.polyline)
             if _num_distinct(points) < 2:
                 dropped["lane_too_few_points"] += 1
             else:
                 raw_lanes.append((fid, feature.lane, points))
         elif kind == "road_line":
             line = feature.road_line
+            line_ids.add(fid)
+            dropped["unused_map_z"] += _has_z(line.polyline)
             add_sign(fid, _points(line.polyline), _ROAD_LINE_TYPES[line.type], kind)
         elif kind == "road_edge":
             edge = feature.road_edge
+            edge_ids.add(fid)
+            dropped["unused_map_z"] += _has_z(edge.polyline)
             add_sign(fid, _points(edge.polyline), _ROAD_EDGE_TYPES[edge.type], kind)
         elif kind in _POLYGON_FEATURES:
-            polygon = _open_polygon(_points(getattr(feature, kind).polygon))
-            add_sign(fid, polygon, _POLYGON_FEATURES[kind], kind)
+            raw = getattr(feature, kind).polygon
+            dropped["unused_map_z"] += _has_z(raw)
+            add_sign(fid, _open_polygon(_points(raw)), _POLYGON_FEATURES[kind], kind)
         elif kind == "stop_sign":
             stop = feature.stop_sign
             stop_lanes.update(int(i) for i in stop.lane)
             if not stop.HasField("position"):
                 dropped["stop_sign_without_position"] += 1
                 continue
+            dropped["unused_map_z"] += bool(stop.position.z)
             half = STOP_SIGN_SIZE_M / 2
             square = np.array([(-half, -half), (half, -half), (half, half), (-half, half)])
             add_sign(fid, square + (stop.position.x, stop.position.y), SignType.STOP_SIGN, kind)
@@ -361,6 +447,8 @@ def _map(scenario: Any, path: str, record: int) -> tuple[list[Lane], list[Sign],
         raise _error(path, record, "MapFeature.id", f"duplicate lane feature id {dup}")
     present = set(lane_ids)
     references: collections.Counter = collections.Counter()
+    # Cumulative arc length at each centerline point (= proto polyline point) of each lane.
+    arcs = {fid: arc_length(points) for fid, _, points in raw_lanes}
 
     def keep(relation: str, ids: Any) -> tuple[int, ...]:
         ids = tuple(dict.fromkeys(int(i) for i in ids))  # unique, in order
@@ -368,7 +456,67 @@ def _map(scenario: Any, path: str, record: int) -> tuple[list[Lane], list[Sign],
         references[relation] += len(ids) - len(kept)
         return kept
 
-    lights = _lights(scenario)
+    def metres(lane_id: int, start: int, end: int, kind: str) -> tuple[float, float]:
+        """Arc lengths along ``lane_id`` at polyline indices ``start`` <= ``end``; indices
+        outside the polyline are clipped to its ends, a reversed pair is swapped (counted)."""
+        arc = arcs[lane_id]
+        last = len(arc) - 1
+        start, end = int(start), int(end)
+        lo, hi = min(max(start, 0), last), min(max(end, 0), last)
+        dropped[f"{kind}_index_clipped"] += (lo != start) + (hi != end)
+        if lo > hi:
+            dropped["neighbor_span_reversed" if kind == "neighbor" else "boundary_reversed"] += 1
+            lo, hi = hi, lo
+        return float(arc[lo]), float(arc[hi])
+
+    def neighbor_spans(fid: int, lane: Any) -> dict[int, tuple[float, float, float, float]]:
+        spans: dict[int, tuple[float, float, float, float]] = {}
+        for neighbor in (*lane.left_neighbors, *lane.right_neighbors):
+            dropped["unused_neighbor_boundaries"] += len(neighbor.boundaries)
+            other = int(neighbor.feature_id)
+            if other not in present:
+                continue  # counted as a dangling left / right reference
+            indices = ("self_start_index", "self_end_index")
+            indices += ("neighbor_start_index", "neighbor_end_index")
+            if not any(neighbor.HasField(name) for name in indices):
+                continue  # no stretch stated: adjacent wherever the lanes lie side by side
+            span = metres(fid, neighbor.self_start_index, neighbor.self_end_index, "neighbor")
+            span += metres(
+                other, neighbor.neighbor_start_index, neighbor.neighbor_end_index, "neighbor"
+            )
+            if other in spans:  # disjoint stretches of the same neighbour: the span over all
+                dropped["neighbor_span_merged"] += 1
+                old = spans[other]
+                span = (
+                    min(old[0], span[0]),
+                    max(old[1], span[1]),
+                    min(old[2], span[2]),
+                    max(old[3], span[3]),
+                )
+            spans[other] = span
+        return spans
+
+    def boundary(fid: int, segments: Any) -> tuple[tuple[float, float, int], ...]:
+        stretches = []
+        for segment in segments:
+            start, end = metres(fid, segment.lane_start_index, segment.lane_end_index, "boundary")
+            feature = int(segment.boundary_feature_id)
+            if feature in edge_ids:
+                kind = BoundaryType.ROAD_EDGE
+            else:
+                kind = _BOUNDARY_TYPES.get(int(segment.boundary_type), BoundaryType.UNKNOWN)
+                dropped["boundary_feature_unknown"] += feature not in line_ids
+            stretches.append((start, end, int(kind)))
+        return tuple(stretches)
+
+    def speed_limit(lane: Any) -> float:
+        mph = float(lane.speed_limit_mph)
+        if not (np.isfinite(mph) and mph >= 0):
+            dropped["lane_bad_speed_limit"] += 1
+            return 0.0
+        return mph * MPH_TO_MPS
+
+    lights = _lights(scenario, dropped)
     references["light"] = len(set(lights) - present)
     references["stop_sign"] = len(stop_lanes - present)
     lanes = []
@@ -384,11 +532,19 @@ def _map(scenario: Any, path: str, record: int) -> tuple[list[Lane], list[Sign],
                 next=keep("next", lane.exit_lanes),
                 light=lights.get(fid, np.full(NUM_HISTORY, int(LightState.UNKNOWN), np.int32)),
                 stop_controlled=fid in stop_lanes,
+                speed_limit=speed_limit(lane),
+                is_intersection=bool(lane.interpolating),
+                left_boundary=boundary(fid, lane.left_boundaries),
+                right_boundary=boundary(fid, lane.right_boundaries),
+                neighbor_spans=neighbor_spans(fid, lane),
             )
         )
     for relation in ("prev", "next", "left", "right"):
         references.setdefault(relation, 0)
-    meta = {"dropped_map": dict(dropped), "dropped_references": dict(references)}
+    meta = {
+        "dropped_map": {reason: int(n) for reason, n in dropped.items() if n},
+        "dropped_references": dict(references),
+    }
     return lanes, signs, meta
 
 

@@ -26,9 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hdgt_jax.model.layers import MLP, Dense, LayerNorm, bf16_matmul
-from hdgt_jax.types import LaneType, LightState, SignType
+from hdgt_jax.types import BoundaryType, LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
+NUM_BOUNDARY_TYPES = len(BoundaryType)
+SPEED_LIMIT_SCALE = 20.0  # m/s: the lane encoder reads speed limits over this
 NUM_SIGN_TYPES = len(SignType)
 NUM_LIGHT_STATES = len(LightState)
 # Sign sub-types whose points form a closed polygon (their first point follows the last).
@@ -143,7 +145,8 @@ class PointNet(nn.Module):
 
 
 class LaneEncoder(nn.Module):
-    """Lane pieces: PointNet geometry + lane-type embedding + light history + stop control."""
+    """Lane pieces: PointNet geometry + lane-type embedding + light history + stop control +
+    the map's attributes: left / right boundary types, speed limit, intersection flag."""
 
     hidden: int
     matmul_dtype: str = "float32"  # of the PointNet's second layer
@@ -155,8 +158,13 @@ class LaneEncoder(nn.Module):
         lane_type: chex.Array,
         light: chex.Array,
         stop: chex.Array,
+        boundary: chex.Array,
+        speed_limit: chex.Array,
+        intersection: chex.Array,
     ) -> chex.Array:
-        """points: [L, P, 2]; lane_type: int [L]; light: int [L, T]; stop: bool [L] -> [L, H]."""
+        """points: [L, P, 2]; lane_type: int [L]; light: int [L, T]; stop: bool [L];
+        boundary: int [L, 2] (left, right ``BoundaryType``); speed_limit: [L] m/s (0:
+        unknown); intersection: bool [L] -> [L, H]."""
         closed = jnp.zeros(points.shape[:1], bool)
         geometry = PointNet(self.hidden, self.matmul_dtype, name="pointnet")(
             polyline_point_features(points, closed)
@@ -164,8 +172,23 @@ class LaneEncoder(nn.Module):
         type_emb = nn.Embed(NUM_LANE_TYPES, self.hidden // 4, name="type_embed")(lane_type)
         # One-hot states of every history step, flattened: the MLP sees when a light changed.
         light_feat = nn.one_hot(light, NUM_LIGHT_STATES).reshape(light.shape[0], -1)
+        # One table for both sides; left and right stay apart by their place in the concat.
+        sides = nn.Embed(NUM_BOUNDARY_TYPES, self.hidden // 8, name="boundary_embed")(boundary)
+        dtype = geometry.dtype
+        known = (speed_limit > 0).astype(dtype)
         ctx = jnp.concatenate(
-            [geometry, type_emb, light_feat, stop[:, None].astype(geometry.dtype)], axis=-1
+            [
+                geometry,
+                type_emb,
+                light_feat,
+                stop[:, None].astype(dtype),
+                sides.reshape(sides.shape[0], -1),
+                # Speed limits are tens of m/s: scaled to about 1, with a known flag.
+                (speed_limit * (1.0 / SPEED_LIMIT_SCALE))[:, None].astype(dtype),
+                known[:, None],
+                intersection[:, None].astype(dtype),
+            ],
+            axis=-1,
         )
         return MLP((self.hidden, self.hidden), name="mlp")(ctx)
 

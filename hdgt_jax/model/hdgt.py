@@ -377,7 +377,15 @@ class HDGT(nn.Module):
         encoders = {"agent": AgentEncoder(self.hidden, NUM_AGENT_TYPES, name="agent_encoder")}
         node_masks = {"agent": graph.agent_mask}
         if self.use_map:
-            raw["lane"] = (lane_points, graph.lane_type, graph.lane_light, graph.lane_stop)
+            raw["lane"] = (
+                lane_points,
+                graph.lane_type,
+                graph.lane_light,
+                graph.lane_stop,
+                graph.lane_boundary,
+                graph.lane_speed_limit,
+                graph.lane_intersection,
+            )
             raw["sign"] = (sign_points, graph.sign_type)
             encoders["lane"] = LaneEncoder(self.hidden, self.matmul_dtype, name="lane_encoder")
             encoders["sign"] = SignEncoder(self.hidden, self.matmul_dtype, name="sign_encoder")
