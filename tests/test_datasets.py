@@ -94,12 +94,14 @@ def test_one_scene_in_three_formats_gives_the_same_lanes_and_lane_graph(same_sce
     assert {lane.id for lane in av2.lanes} == {lane.id for lane in it.lanes}
     for relation in ("next", "prev", "left", "right"):
         assert _lane_graph(wm, relation) == _lane_graph(av2, relation), relation
-    # lanelet2's vehicle routing graph links the vehicle lanes as AV2 does.
-    vehicle = {lane.id for lane in it.lanes if lane.lane_type != 3}  # not bike lanes
-    for relation, count in (("next", 33), ("prev", 33), ("left", 7), ("right", 7)):
-        av2_vehicle = {(u, v) for u, v in _lane_graph(av2, relation) if {u, v} <= vehicle}
-        assert _lane_graph(it, relation) == av2_vehicle, relation
-        assert len(av2_vehicle) == count, relation
+    # lanelet2's routing graphs (vehicle and bicycle, merged) link every lane as AV2 does:
+    # 33 successors between vehicle lanes, 34 between bike lanes and 12 from one to the other.
+    bike = {lane.id for lane in it.lanes if lane.lane_type == 3}
+    for relation, count in (("next", 79), ("prev", 79), ("left", 7), ("right", 7)):
+        assert _lane_graph(it, relation) == _lane_graph(av2, relation), relation
+        assert len(_lane_graph(av2, relation)) == count, relation
+    mixed = {(u, v) for u, v in _lane_graph(av2, "next") if (u in bike) != (v in bike)}
+    assert len(mixed) == 12
 
 
 def _graph_config(name, num_history, num_future):
