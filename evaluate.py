@@ -16,7 +16,8 @@ shards, whose header comes from the ``--submission-*`` flags (``--submission-acc
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import cli, evaluation, run_config
+from hdgt_jax import evaluation, run_config
+from hdgt_jax.commands import common
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
@@ -81,7 +82,7 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
+    with common.one_line_errors(flags.FLAGS.verbosity >= 1):
         run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
         if _BASELINE.value == "constant_velocity" and flags.FLAGS["checkpoint"].present:
             raise ValueError(
@@ -102,4 +103,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main, flags_parser=cli.parse_flags)
+    common.run_absl(main)

@@ -9,7 +9,8 @@ import os
 from absl import app, flags
 from ml_collections import config_flags
 
-from hdgt_jax import cli, experiment, run_config
+from hdgt_jax import run_config, train_loop
+from hdgt_jax.commands import common
 
 _DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
 
@@ -26,10 +27,10 @@ flags.mark_flags_as_required(["workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    with cli.one_line_errors(flags.FLAGS.verbosity >= 1):
+    with common.one_line_errors(flags.FLAGS.verbosity >= 1):
         run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
-        experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+        train_loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 
 
 if __name__ == "__main__":
-    app.run(main, flags_parser=cli.parse_flags)
+    common.run_absl(main)

@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hdgt_jax import training
+from hdgt_jax.batch import collate
 from hdgt_jax.data.graph_config import DEFAULT_MAX_IN_EDGES
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.types import collate
 from tests import graph_factory as gf
 
 

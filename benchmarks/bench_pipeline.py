@@ -11,7 +11,7 @@ Prints one line each for:
   (ArrayRecord shards) against the padded arrays' bytes per scene;
 - ``bytes``: bytes per scene for the synthetic Waymo preset with ``configs/waymo.py``'s
   padding, and for the real Waymo fixtures (``../shared/fixtures/waymo``, where present);
-- ``input``: batches/s of ``input_pipeline.train_iterator`` over the default split (global
+- ``input``: batches/s of ``train_input.train_iterator`` over the default split (global
   batch of the default config), against the batches/s the default train step consumes
   on this machine (its compiled step timed on one batch).
 
@@ -35,7 +35,7 @@ import jax  # noqa: E402
 
 from configs import default, waymo  # noqa: E402
 from hdgt_jax import run_config, training  # noqa: E402
-from hdgt_jax.data import input_pipeline  # noqa: E402
+from hdgt_jax.data import train_input  # noqa: E402
 
 FIXTURES = REPO.parent / "shared" / "fixtures" / "waymo"
 
@@ -100,7 +100,7 @@ def bench_bytes(root: str, waymo_scenes: int) -> None:
 
 def bench_input(config, cached, *, batches: int, threads: int, workers: int, steps: int):
     batch_size = config.train.batch_size
-    with input_pipeline.train_iterator(
+    with train_input.train_iterator(
         cached, batch_size, seed=0, threads=threads, workers=workers
     ) as it:
         next(it)  # start-up (threads, worker processes) is not timed

@@ -1,4 +1,4 @@
-"""Prediction throughput on the CPU: the ``hdgt_jax.predict`` CLI path and its parts.
+"""Prediction throughput on the CPU: the ``hdgt_jax.commands.predict`` CLI path and its parts.
 
 Usage (from the repository root):
   PYTHONPATH=. python benchmarks/bench_predict.py                      # every group
@@ -26,10 +26,11 @@ from pathlib import Path
 
 import jax
 
-from hdgt_jax import predict, run_config, training
+from hdgt_jax import run_config, training
+from hdgt_jax.batch import collate
 from hdgt_jax.checkpoints import Checkpoints
+from hdgt_jax.commands import predict
 from hdgt_jax.predictor import Predictor
-from hdgt_jax.types import collate
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
 # group -> (config module, CLI invocations: (PATHs, --map or None))

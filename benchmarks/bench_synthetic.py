@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from hdgt_jax.data import synthetic
+from hdgt_jax.data.simulators import synthetic
 
 
 def bench(name: str, cfg: synthetic.SyntheticConfig, num_scenes: int, seed: int) -> None:

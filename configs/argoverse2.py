@@ -3,7 +3,8 @@
   python train.py --workdir W --config configs/argoverse2.py --config.data.data_dir=DIR
 
 DIR holds ``train/``, ``val/`` and ``test/`` folders of scenario directories
-(``<id>/scenario_<id>.parquet`` + ``log_map_archive_<id>.json``; hdgt_jax/data/argoverse2.py).
+(``<id>/scenario_<id>.parquet`` + ``log_map_archive_<id>.json``;
+hdgt_jax/data/datasets/argoverse2.py).
 Targets are the focal and scored tracks. Padding: see the coverage table in the README.
 """
 

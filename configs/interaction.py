@@ -3,7 +3,8 @@
   python train.py --workdir W --config configs/interaction.py --config.data.data_dir=DIR
 
 DIR holds ``maps/<Scenario>.osm``, ``train/<Scenario>_train.csv`` and ``val/<Scenario>_val.csv``
-(``hdgt_jax/data/interaction.py``). ``--config.data.num_train_scenes=N`` limits a quick run to
+(``hdgt_jax/data/datasets/interaction.py``). ``--config.data.num_train_scenes=N`` limits a quick
+run to
 the first N cases. Padding: see the coverage table in the README (sized from real scenes).
 
 The recipe is time-boxed for a first run on a small set (a few hundred to a few thousand cases),
@@ -11,7 +12,7 @@ with a peak learning rate of 1e-3: it stops after ``train.time_limit_minutes`` =
 30 epochs, whichever comes first) with its learning-rate schedule decayed to 0 at that point,
 and leaves a checkpoint and a val evaluation. ``--config.train.time_limit_minutes=0`` trains the
 30 epochs whatever they take (the whole dataset); the time counts from the start of
-``train.py``, graph building included (``python -m hdgt_jax.data.prepare`` builds the graphs
+``train.py``, graph building included (``python -m hdgt_jax.commands.prepare`` builds the graphs
 beforehand).
 """
 

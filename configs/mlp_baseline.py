@@ -1,4 +1,4 @@
-"""The map-free MLP baseline (``hdgt_jax/model/mlp_baseline.py``) on the default data.
+"""The map-free MLP baseline (``hdgt_jax/model/baselines.py``) on the default data.
 
   python train.py --workdir W --config configs/mlp_baseline.py
   python evaluate.py --workdir W --baseline mlp

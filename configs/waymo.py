@@ -3,7 +3,7 @@
   python train.py --workdir W --config configs/waymo.py --config.data.data_dir=DIR
 
 DIR holds ``training/``, ``validation/`` and ``testing/`` folders of ``*.tfrecord*`` files
-(``hdgt_jax/data/waymo.py``; per-file record indexes are kept next to the graph cache).
+(``hdgt_jax/data/datasets/waymo.py``; per-file record indexes are kept next to the graph cache).
 The paper's model: hidden 128, 6 layers. Padding: see the coverage table in the README.
 """
 

@@ -3,11 +3,11 @@
 
 ``evaluate`` (``evaluate.py``) restores a checkpoint and runs the model over a split; for each
 batch it hands the host batch and prediction to ``target_rows`` (numpy, the dataset's global
-frame) and accumulates the benchmark metrics (``hdgt_jax.benchmark_metrics``) next to the
-generic ones. The training loop (``experiment.py``) uses ``evaluate_metrics`` and the
+frame) and accumulates the benchmark metrics (``hdgt_jax.leaderboard``) next to the
+generic ones. The training loop (``train_loop.py``) uses ``evaluate_metrics`` and the
 constant-velocity baseline. Baselines (``BASELINES``) go through the same loop: the
 constant-velocity model ``ConstantVelocity`` (a parameter-free module with the model's call)
-and a trained run of the map-free MLP (``model/mlp_baseline.py``).
+and a trained run of the map-free MLP (``model/baselines.py``).
 """
 
 from __future__ import annotations
@@ -23,21 +23,21 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import tqdm
 from jax.experimental import multihost_utils
 
 from hdgt_jax import metrics as metrics_lib
-from hdgt_jax import run_config, training
+from hdgt_jax import run_config, sharding, training
+from hdgt_jax.batch import Batch, Prediction
 from hdgt_jax.checkpoints import Checkpoints
-from hdgt_jax.data import pipeline
+from hdgt_jax.data import feeding
+from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.inference import make_predict_fn
+from hdgt_jax.model.baselines import ConstantVelocity
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Batch, Prediction, SceneGraph
 
 # ``evaluate(..., baseline=NAME)``: the constant-velocity model and the map-free MLP run.
 BASELINES: tuple[str, ...] = ("constant_velocity", "mlp")
@@ -65,7 +65,7 @@ def target_rows(
     batch: Batch, pred: Prediction, scene_meta: Sequence[Mapping] | None = None
 ) -> dict[str, np.ndarray]:
     """One row per real target of a host batch, in the dataset's global frame (the scene
-    frame plus ``batch.scene_origin``): the ``benchmark_metrics`` input.
+    frame plus ``batch.scene_origin``): the ``leaderboard`` input.
 
     Keys: scene (index in the split), agent_id, agent_type, is_ego, traj [N, K, F, 2],
     prob [N, K] (most likely first), gt [N, F, 2], gt_mask [N, F], gt_heading [N, F],
@@ -116,7 +116,7 @@ class SceneObjects:
         self,
         bench: Any,
         source: Any,
-        cached: pipeline.CachedSplit,
+        cached: cache_store.CachedSplit,
         *,
         workers: int = 0,
         ahead: int = 64,
@@ -202,10 +202,10 @@ def _read_scene_objects(task: tuple[int, int, str, str]) -> dict[str, np.ndarray
 
 
 def benchmark_module(dataset: str) -> Any | None:
-    """The ``benchmark_metrics`` module of a dataset, or None (synthetic: generic only)."""
-    from hdgt_jax import benchmark_metrics
+    """The ``leaderboard`` module of a dataset, or None (synthetic: generic only)."""
+    from hdgt_jax import leaderboard
 
-    return benchmark_metrics.METRIC_SETS.get(dataset)
+    return leaderboard.METRIC_SETS.get(dataset)
 
 
 def benchmark_kwargs(module: Any, num_modes: int) -> dict[str, Any]:
@@ -247,7 +247,7 @@ def write_submission(
     [N, K, F, 2], ``prob`` [N, K] (most likely first), ``cur_xy`` [N, 2] and
     ``cur_heading`` [N]. INTERACTION: ``out`` is a directory that gets
     ``single_agent/<Scenario>_sub.csv`` and ``multi_agent/<Scenario>_sub.csv``, whose yaws
-    are the collision metrics' own (``benchmark_metrics.interaction.motion_heading``);
+    are the collision metrics' own (``leaderboard.interaction.motion_heading``);
     Argoverse 2: ``out`` is the submission ``.parquet`` file, one track per scenario: its
     focal track (the single-agent benchmark scores it alone; av2 reads one probability
     vector per scenario).
@@ -261,7 +261,7 @@ def write_submission(
       The paths written.
     """
     if dataset == "waymo":
-        from hdgt_jax.data import waymo_submission
+        from hdgt_jax.data.datasets import waymo_submission
 
         paths, _ = waymo_submission.write(
             out,
@@ -274,8 +274,8 @@ def write_submission(
         )
         return paths
     if dataset == "interaction":
-        from hdgt_jax.benchmark_metrics import interaction as interaction_metrics
-        from hdgt_jax.data import interaction
+        from hdgt_jax.data.datasets import interaction
+        from hdgt_jax.leaderboard import interaction as interaction_metrics
 
         metas = [scene_meta[i] for i in rows["scene"]]
         future = slice(interaction.NUM_HISTORY, None)
@@ -299,7 +299,7 @@ def write_submission(
             *interaction.write_submission(os.path.join(out, "multi_agent"), sub, multi_agent=True),
         ]
     if dataset == "argoverse2":
-        from hdgt_jax.data import argoverse2
+        from hdgt_jax.data.datasets import argoverse2
 
         focal = focal_mask(rows["scene"], rows["agent_id"], scene_meta)
         rows = {k: np.asarray(v)[focal] for k, v in rows.items()}
@@ -334,7 +334,7 @@ def write_submission(
 def evaluate_metrics(
     eval_step: Any,
     params: Any,
-    split: pipeline.CachedSplit,
+    split: cache_store.CachedSplit,
     batch_size: int,
     mesh: jax.sharding.Mesh,
     *,
@@ -350,46 +350,22 @@ def evaluate_metrics(
 
 
 def _device_batches(split, batch_size, mesh, *, desc, progress) -> Iterable[Batch]:
-    host = pipeline.eval_batches(
+    host = feeding.eval_batches(
         split, batch_size, process_index=jax.process_index(), process_count=jax.process_count()
     )
-    num = pipeline.steps_per_epoch(len(split), batch_size)
-    with pipeline.Prefetcher(host, transform=lambda b: pipeline.shard_batch(b, mesh)) as feed:
+    num = feeding.steps_per_epoch(len(split), batch_size)
+    with feeding.Prefetcher(host, transform=lambda b: sharding.shard_batch(b, mesh)) as feed:
         yield from tqdm.tqdm(feed, total=num, desc=desc, leave=False, disable=not progress)
 
 
-class ConstantVelocity(nn.Module):
-    """The constant-velocity baseline as a parameter-free model with ``HDGT``'s call: every
-    agent keeps its last observed velocity (``apply`` with ``{"params": {}}``).
-
-    In the agent frame the prediction at future step t (1-based) is ``t * dt * v``: one mode
-    (K = 1) with logit 0, i.e. probability 1.
-
-    Attributes:
-      dt: step length, s.
-    """
-
-    dt: float
-
-    def __call__(self, graph: SceneGraph, num_scenes: int = 1) -> tuple[jax.Array, jax.Array]:
-        """graph: one scene or a union of ``num_scenes`` scenes (rows are independent) ->
-        (traj [A, 1, F, 2] m, logits [A, 1])."""
-        del num_scenes
-        vel = graph.agent_hist[:, -1, 2:4]  # [A, 2] agent frame, m/s
-        num_future = graph.agent_future.shape[-2]
-        steps = jnp.arange(1, num_future + 1, dtype=vel.dtype) * self.dt
-        traj = steps[:, None] * vel[:, None, None, :]  # [A, 1, F, 2]
-        return traj, jnp.zeros(traj.shape[:2], vel.dtype)
-
-
 def constant_velocity_metrics(
-    split: pipeline.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
+    split: cache_store.CachedSplit, dt: float, batch_size: int, *, miss_threshold_m: float
 ) -> dict[str, Any]:
     """Metrics of the constant-velocity baseline (``ConstantVelocity``) over a whole split,
     scored by the same metric code as the model."""
     eval_step = training.make_eval_step(ConstantVelocity(dt=float(dt)), miss_threshold_m)
     accumulated = None
-    for batch in pipeline.eval_batches(split, batch_size):
+    for batch in feeding.eval_batches(split, batch_size):
         acc = eval_step({}, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
     return finalize(accumulated)
@@ -409,7 +385,7 @@ def evaluate(
     """Evaluates a checkpoint of the run in ``workdir`` on ``split``, or a baseline.
 
     Prints a metrics table (overall and per agent type) and, for a real dataset, its own
-    benchmark metrics (``hdgt_jax.benchmark_metrics``); writes
+    benchmark metrics (``hdgt_jax.leaderboard``); writes
     ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
     per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
     selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
@@ -429,7 +405,7 @@ def evaluate(
     """
     workdir = os.path.abspath(workdir)
     if submission and config.data.dataset == "waymo":
-        from hdgt_jax.data import waymo_submission
+        from hdgt_jax.data.datasets import waymo_submission
 
         waymo_submission.check_request(submission, submission_header)
     if baseline and baseline not in BASELINES:
@@ -451,7 +427,7 @@ def evaluate(
         )
         restore.resolve(checkpoint)  # before the data are read
     source, cached = run_config.load_split(config, workdir, split, progress=progress)
-    mesh = pipeline.make_mesh()
+    mesh = sharding.make_mesh()
     if restore is None:
         model, params, step, num_modes = ConstantVelocity(dt=float(source.dt)), {}, None, 1
     else:
@@ -468,7 +444,7 @@ def evaluate(
     bench_acc = bench.zeros() if bench else None
     batch_size = config.train.eval_batch_size
     accumulated, rows, targets = None, [], []
-    host_batches = pipeline.eval_batches(cached, batch_size)
+    host_batches = feeding.eval_batches(cached, batch_size)
     objects = None  # Waymo's overlap rate: every object of each scene, read again
     if bench is not None and hasattr(bench, "scene_objects"):
         objects = SceneObjects(bench, source, cached, workers=int(config.data.num_workers))

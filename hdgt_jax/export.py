@@ -1,6 +1,6 @@
 """The batch inference of a trained run as a self-contained program (``jax.export``).
 
-  python -m hdgt_jax.export --workdir W --out DIR [--batch-size B] [--checkpoint C]
+  python -m hdgt_jax.commands.export --workdir W --out DIR [--batch-size B] [--checkpoint C]
       [--platforms cpu,cuda]
 
 writes into DIR:
@@ -18,13 +18,12 @@ writes into DIR:
   config (padding sizes, in-edge caps), dt, history / future lengths, K, B, the run and the
   jax version that wrote it.
 
-``load(DIR)`` runs it without the model code: it needs jax and numpy, and ``hdgt_jax.types``
+``load(DIR)`` runs it without the model code: it needs jax and numpy, and ``hdgt_jax.scene``
 / ``hdgt_jax.data`` to turn scenes into inputs, never ``hdgt_jax.model``.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -35,10 +34,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax import cli, host_memory
-from hdgt_jax.data import pipeline
+from hdgt_jax import host_memory
+from hdgt_jax.batch import Batch, Prediction, SceneGraph, collate
+from hdgt_jax.data.cache import records
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.types import Batch, Prediction, Scene, SceneGraph, collate
+from hdgt_jax.scene import Scene
 
 FORMAT_VERSION = 1
 PROGRAM_FILE = "predict.jaxexport"
@@ -65,7 +65,7 @@ NOT_FED = (
 def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = None) -> dict:
     """Writes the program, parameters and signature of a ``hdgt_jax.Predictor`` (its batch
     size) into ``out_dir``; returns the signature."""
-    template = pipeline.graph_to_arrays(predictor.example_batch())
+    template = records.graph_to_arrays(predictor.example_batch())
     inputs = {k: v for k, v in template.items() if _is_input(k)}
     params = flatten_params(jax.device_get(predictor.params))
     program = _program(predictor.predict_fn, template)
@@ -120,7 +120,7 @@ def _program(predict_fn: Any, template: Mapping[str, np.ndarray]) -> Any:
             else jnp.zeros(v.shape, jax.dtypes.canonicalize_dtype(v.dtype))
             for k, v in template.items()
         }
-        pred = predict_fn(unflatten_params(params), pipeline.arrays_to_graph(arrays))
+        pred = predict_fn(unflatten_params(params), records.arrays_to_graph(arrays))
         return {k: getattr(pred, k) for k in OUTPUTS}
 
     return jax.jit(program)
@@ -183,7 +183,7 @@ class ExportedPredictor:
         if not os.path.exists(path):
             raise ValueError(
                 f"{path} does not exist: is {directory!r} a directory written by "
-                "python -m hdgt_jax.export?"
+                "python -m hdgt_jax.commands.export?"
             )
         with open(path) as f:
             self.signature = sig = json.load(f)
@@ -222,7 +222,7 @@ class ExportedPredictor:
         )
 
     def __call__(self, batch: Batch | Mapping[str, np.ndarray]) -> Prediction:
-        arrays = pipeline.graph_to_arrays(batch) if isinstance(batch, SceneGraph) else batch
+        arrays = records.graph_to_arrays(batch) if isinstance(batch, SceneGraph) else batch
         missing = sorted(set(self._inputs) - set(arrays))
         if missing:
             raise ValueError(f"exported program: missing inputs {missing}")
@@ -263,41 +263,3 @@ class ExportedPredictor:
 def load(directory: str) -> ExportedPredictor:
     """The exported program in ``directory`` as a callable (see ``ExportedPredictor``)."""
     return ExportedPredictor(directory)
-
-
-# ----------------------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------------------
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(
-        prog="python -m hdgt_jax.export",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--workdir", required=True, help="the training run (train.py --workdir)")
-    p.add_argument("--out", required=True, help="directory to write the program into")
-    p.add_argument("--checkpoint", default="latest", help="'latest', 'best' or a step number")
-    p.add_argument("--batch-size", type=int, default=None, help="default: the run's eval batch")
-    p.add_argument(
-        "--platforms", default="", help="comma-separated, e.g. cpu,cuda (default: this machine)"
-    )
-    p.add_argument("--verbosity", type=int, default=0, help="1: tracebacks for errors")
-    args = p.parse_args(argv)
-    from hdgt_jax.predictor import Predictor
-
-    with cli.one_line_errors(args.verbosity >= 1):
-        predictor = Predictor.from_workdir(
-            args.workdir, args.checkpoint, batch_size=args.batch_size
-        )
-        platforms = [s for s in args.platforms.split(",") if s] or None
-        sig = export(predictor, args.out, platforms=platforms)
-    print(
-        f"wrote {args.out}: {PROGRAM_FILE} (batch {sig['batch_size']}, {sig['platforms']}), "
-        f"{PARAMS_FILE} ({len(sig['params'])} arrays), {SIGNATURE_FILE}"
-    )
-
-
-if __name__ == "__main__":
-    main()

@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 
 from hdgt_jax import host_memory
+from hdgt_jax.batch import Batch, Prediction
 from hdgt_jax.model import batching
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Batch, Prediction
 
 
 @functools.lru_cache(maxsize=16)

@@ -23,8 +23,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from hdgt_jax.enums import AgentType
 from hdgt_jax.losses import valid_targets
-from hdgt_jax.types import AgentType
 
 TYPE_GROUPS: dict[str, int] = {
     "vehicle": int(AgentType.VEHICLE),

@@ -6,7 +6,7 @@ the run's graph config, runs the jitted batch inference of ``hdgt_jax.inference`
 of a fixed size (the last one padded, so one compilation serves any number of scenes) and
 returns one ``ScenePrediction`` per scene, in input order.
 
-Like ``experiment.py`` it reads the run's config (through ``run_config``); it runs on one
+Like ``train_loop.py`` it reads the run's config (through ``run_config``); it runs on one
 device.
 """
 
@@ -22,12 +22,15 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from hdgt_jax import run_config
+from hdgt_jax import run_config, sharding
+from hdgt_jax.batch import Batch, Prediction, SceneGraph, collate
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import graph as graph_lib
-from hdgt_jax.data import pipeline
+from hdgt_jax.data.datasets import registry
+from hdgt_jax.data.datasets import synthetic as synthetic_dataset
+from hdgt_jax.enums import AgentType
 from hdgt_jax.inference import make_predict_fn
-from hdgt_jax.types import Agents, AgentType, Batch, Prediction, Scene, SceneGraph, collate
+from hdgt_jax.scene import Agents, Scene
 
 # ``SceneGraph.num_truncated`` kinds that are not padding cuts: agents never observed in the
 # history have no node in any padding.
@@ -267,7 +270,7 @@ def run_steps(config: ml_collections.ConfigDict) -> tuple[float, int, int]:
     """(dt, num_history, num_future) of a run's data source, without reading any data."""
     data = config.data
     if data.dataset == "synthetic":
-        source = pipeline.SyntheticSource(
+        source = synthetic_dataset.SyntheticSource(
             split="test",
             num_scenes=1,
             seed=config.seed,
@@ -275,7 +278,7 @@ def run_steps(config: ml_collections.ConfigDict) -> tuple[float, int, int]:
             overrides=data.synthetic.to_dict(),
         )
         return source.dt, source.num_history, source.num_future
-    module = pipeline.dataset_module(data.dataset)
+    module = registry.dataset_module(data.dataset)
     return float(module.DT), int(module.NUM_HISTORY), int(module.NUM_FUTURE)
 
 
@@ -313,7 +316,7 @@ def _restore_params(predictor: Predictor, directory: str, checkpoint: str | int)
         directory, keep=config.train.keep_checkpoints, best_metric=run_config.BEST_METRIC
     )
     try:
-        mesh = pipeline.make_mesh(jax.local_devices()[:1])
+        mesh = sharding.make_mesh(jax.local_devices()[:1])
         state, step = run_config.restore_state(
             ckpts, config, predictor.model, predictor.example_batch(), mesh, checkpoint
         )

@@ -19,12 +19,16 @@ import jax
 import ml_collections
 
 from hdgt_jax import training
+from hdgt_jax.batch import Batch
 from hdgt_jax.checkpoints import Checkpoints
-from hdgt_jax.data import pipeline
+from hdgt_jax.data import feeding
+from hdgt_jax.data.cache import build as cache_build
+from hdgt_jax.data.cache import store as cache_store
+from hdgt_jax.data.datasets import base, registry
 from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.enums import AgentType
+from hdgt_jax.model.baselines import MLPBaseline
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.model.mlp_baseline import MLPBaseline
-from hdgt_jax.types import AgentType, Batch
 
 # Fields a resumed run may change: they decide neither the state's shapes nor the data a step
 # sees. ``num_steps`` / ``num_epochs`` extend (or shorten) the run and rescale the learning-rate
@@ -156,9 +160,9 @@ def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
 
 def scene_source(
     config: ml_collections.ConfigDict, split: str, workdir: str = ""
-) -> pipeline.SceneSource:
+) -> base.SceneSource:
     data = config.data
-    return pipeline.load_scenes(
+    return registry.load_scenes(
         data.dataset,
         split,
         data_dir=data.data_dir,
@@ -178,7 +182,7 @@ def load_split(
     progress: bool = True,
     num_workers: int | None = None,
     **preprocess_options: Any,
-) -> tuple[pipeline.SceneSource, pipeline.CachedSplit]:
+) -> tuple[base.SceneSource, cache_store.CachedSplit]:
     """The scene source and the preprocessed (cached) graphs of a split.
 
     ``num_workers`` (default ``config.data.num_workers``) and ``preprocess_options``
@@ -186,7 +190,7 @@ def load_split(
     """
     source = scene_source(config, split, workdir)
     cfg = graph_config(config.data, source.num_history, source.num_future)
-    cached = pipeline.preprocess(
+    cached = cache_build.preprocess(
         source,
         cfg,
         cache_dir(config, workdir),
@@ -293,7 +297,7 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
     > 0), the schedule. ``schedule`` repeats the last check once the split is read.
     """
     data, train = config.data, config.train
-    datasets = ("synthetic", *pipeline.DATASET_MODULES)
+    datasets = ("synthetic", *registry.DATASET_MODULES)
     if data.dataset not in datasets:
         raise ValueError(
             f"data.dataset={data.dataset!r} is not a dataset; choose one of {datasets}"
@@ -362,7 +366,7 @@ def schedule(config: ml_collections.ConfigDict, num_scenes: int) -> Schedule:
     """The run's step counts for a training split of ``num_scenes`` scenes; ValueError naming
     the field when they give no step or the warm-up does not fit."""
     train, optim = config.train, config.optim
-    per_epoch = pipeline.steps_per_epoch(num_scenes, train.batch_size)
+    per_epoch = feeding.steps_per_epoch(num_scenes, train.batch_size)
     total = train.num_steps if train.num_steps > 0 else int(train.num_epochs * per_epoch)
     if total < 1:
         raise ValueError(

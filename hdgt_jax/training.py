@@ -23,8 +23,9 @@ import optax
 from flax import struct
 
 from hdgt_jax import host_memory, losses, metrics
+from hdgt_jax.batch import Batch, SceneGraph
+from hdgt_jax.enums import EdgeType
 from hdgt_jax.model import batching
-from hdgt_jax.types import Batch, EdgeType, SceneGraph
 
 
 @struct.dataclass(frozen=True)

@@ -11,8 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hdgt_jax.ops import geometry  # noqa: E402
-from hdgt_jax.types import AgentType, SceneGraph, SignType  # noqa: E402
+from hdgt_jax.batch import SceneGraph
+from hdgt_jax.enums import AgentType, SignType
+from hdgt_jax.ops import geometry
 
 _AGENT_COLORS = {
     int(AgentType.VEHICLE): "tab:blue",

@@ -16,19 +16,17 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from hdgt_jax.ops import geometry
-from hdgt_jax.types import (
+from hdgt_jax.batch import EdgeSet, SceneGraph, collate
+from hdgt_jax.enums import (
     EDGE_TYPES,
     AgentType,
     BoundaryType,
-    EdgeSet,
     EdgeType,
     LaneType,
     LightState,
-    SceneGraph,
     SignType,
-    collate,
 )
+from hdgt_jax.ops import geometry
 
 DEFAULT_SLOTS: Mapping[str, int] = {
     "agent2agent": 4,

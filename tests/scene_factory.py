@@ -6,7 +6,8 @@ import dataclasses
 
 import numpy as np
 
-from hdgt_jax.types import Agents, AgentType, Lane, LightState, Scene, Sign, SignType
+from hdgt_jax.enums import AgentType, LightState, SignType
+from hdgt_jax.scene import Agents, Lane, Scene, Sign
 
 
 def random_scene(

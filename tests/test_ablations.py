@@ -1,4 +1,4 @@
-"""The ablation sweep (``python -m hdgt_jax.experiments.ablations``): a budget-stopped tiny
+"""The ablation sweep (``python -m hdgt_jax.commands.ablations``): a budget-stopped tiny
 run and the constant-velocity baseline give reports with comparable numbers, a switch the
 config lacks is reported as unavailable, finished runs are skipped on a re-run and a crashed
 run is reported and retried.
@@ -19,7 +19,8 @@ import pytest
 
 from configs import default, tiny
 from hdgt_jax import evaluation
-from hdgt_jax.experiments import ablations
+from hdgt_jax.experiments import sweep as sweep_lib
+from hdgt_jax.experiments import variants
 from tests.conftest import run_script
 
 _BUDGET_MINUTES = 0.05  # 3 s from the process start: spent before the first step compiles
@@ -34,11 +35,11 @@ def _missing_switch() -> tuple[str, str, bool]:
     """(variant, field, dropped): the first variant whose switch the tiny config lacks (yet),
     else ``_FALLBACK`` with dropped=True (the sweep's config drops that field)."""
     config = tiny.get_config()
-    for variant in ablations.VARIANTS:
-        missing = [f for f in variant.overrides if not ablations.has_field(config, f)]
+    for variant in variants.VARIANTS:
+        missing = [f for f in variant.overrides if not variants.has_field(config, f)]
         if missing:
             return variant.name, missing[0], False
-    assert ablations.has_field(config, _FALLBACK[1]), _FALLBACK
+    assert variants.has_field(config, _FALLBACK[1]), _FALLBACK
     return (*_FALLBACK, True)
 
 
@@ -79,7 +80,7 @@ def sweep(tmp_path_factory, subprocess_env):
             f.write(_DROPPED_CONFIG)
     proc = run_script(
         "-m",
-        "hdgt_jax.experiments.ablations",
+        "hdgt_jax.commands.ablations",
         f"--workdir={workdir}",
         f"--config={config_file}",
         "--config.train.num_steps=4",
@@ -157,19 +158,19 @@ def test_a_rerun_skips_finished_runs_and_refuses_other_settings(sweep, capsys):
     workdir, _ = sweep
     record = workdir / "runs" / "mlp" / "seed_0" / "run.json"
     before = (record.stat().st_mtime_ns, record.read_text())
-    ablations.run_sweep(
+    sweep_lib.run_sweep(
         str(workdir), _tiny_config(), seeds=1, budget_minutes=_BUDGET_MINUTES, variants=_VARIANTS
     )
     assert "mlp seed 0: done before, skipped" in capsys.readouterr().out
     assert (record.stat().st_mtime_ns, record.read_text()) == before
     with pytest.raises(ValueError, match="budget: 0.05 min -> 0.1 min"):
-        ablations.run_sweep(
+        sweep_lib.run_sweep(
             str(workdir), _tiny_config(), seeds=1, budget_minutes=0.1, variants=_VARIANTS
         )
     other = _tiny_config()
     other.model.hidden = 8
     with pytest.raises(ValueError, match="model.hidden: 16 -> 8"):
-        ablations.run_sweep(
+        sweep_lib.run_sweep(
             str(workdir), other, seeds=1, budget_minutes=_BUDGET_MINUTES, variants=_VARIANTS
         )
 
@@ -187,7 +188,7 @@ def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
         raise RuntimeError("disk on fire")
 
     monkeypatch.setattr(evaluation, "evaluate", broken)
-    results = ablations.run_sweep(
+    results = sweep_lib.run_sweep(
         str(workdir), _tiny_config(), seeds=1, budget_minutes=1, variants=["constant_velocity"]
     )
     (run,) = results["variants"][0]["runs"]
@@ -199,7 +200,7 @@ def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
     assert "| constant_velocity | " in table and "0 (1 crashed)" in table
     assert "## Crashed runs" in table and "disk on fire" in table
     monkeypatch.setattr(evaluation, "evaluate", real)
-    results = ablations.run_sweep(
+    results = sweep_lib.run_sweep(
         str(workdir), _tiny_config(), seeds=1, budget_minutes=1, variants=["constant_velocity"]
     )
     assert "crashed before" in capsys.readouterr().out
@@ -210,24 +211,24 @@ def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
 def test_the_default_budget_fits_the_whole_table_into_90_minutes():
     config = default.get_config()
     seeds = [0, 1]
-    planned = ablations.plan(config, seeds, "cache")
+    planned = sweep_lib.plan(config, seeds, "cache")
     by_name = {p.variant.name: p for p in planned}
-    assert list(by_name) == [v.name for v in ablations.VARIANTS]
+    assert list(by_name) == [v.name for v in variants.VARIANTS]
     for p in planned:
         if p.unavailable:  # declared, not faked: the field is really missing
-            missing = [f for f in p.variant.overrides if not ablations.has_field(config, f)]
+            missing = [f for f in p.variant.overrides if not variants.has_field(config, f)]
             assert p.unavailable == f"config has no field {missing[0]}" and not p.configs
     assert by_name["layers_3"].same_as == "full"  # the default has 3 layers: no second copy
     assert by_name["layers_1"].configs[1].model.num_layers == 1
     assert by_name["mlp"].configs[0].model.name == "mlp"
     assert by_name["mlp"].configs[0].model.num_modes == config.model.num_modes
     assert [c.seed for c in by_name["gcn"].configs.values()] == seeds
-    budget = ablations.default_budget_s(planned, len(seeds))
+    budget = sweep_lib.default_budget_s(planned, len(seeds))
     # fully_connected builds graphs of its own (data.semantic_edges): twice the preparation.
-    assert ablations.data_sections(planned) == 2
-    runs = len(ablations.trained(planned)) * len(seeds)
+    assert sweep_lib.data_sections(planned) == 2
+    runs = len(sweep_lib.trained(planned)) * len(seeds)
     assert runs >= 2 * 9  # 8 HDGT variants (layers_3 is full) and the MLP, two seeds each
-    assert 60 <= budget and ablations.estimate_minutes(planned, len(seeds), budget) <= 90
+    assert 60 <= budget and sweep_lib.estimate_minutes(planned, len(seeds), budget) <= 90
     with pytest.raises(ValueError, match="unknown variant"):
-        ablations.select(planned, ["full", "nope"])
-    assert os.path.exists(os.path.join(ablations.REPO, "configs", "default.py"))
+        sweep_lib.select(planned, ["full", "nope"])
+    assert os.path.exists(os.path.join(sweep_lib.REPO, "configs", "default.py"))

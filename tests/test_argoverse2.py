@@ -18,11 +18,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from hdgt_jax.data import argoverse2 as av2
+from hdgt_jax.data.datasets import argoverse2 as av2
 from hdgt_jax.data.graph import build_graph, graph_summary
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.data.repair import repair_scene
-from hdgt_jax.types import Agents, AgentType, BoundaryType, LaneType, Scene, SignType
+from hdgt_jax.enums import AgentType, BoundaryType, LaneType, SignType
+from hdgt_jax.scene import Agents, Scene
 from tests.scene_factory import transform_scene
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
@@ -523,8 +524,8 @@ def test_benchmark_and_submission_take_the_focal_track_only(tmp_path):
     and the submission holds one track, the focal one, read back with its own
     probabilities (not the scored track's)."""
     from hdgt_jax import evaluation
-    from hdgt_jax.benchmark_metrics import argoverse2 as av2_metrics
-    from hdgt_jax.types import Prediction, collate
+    from hdgt_jax.batch import Prediction, collate
+    from hdgt_jax.leaderboard import argoverse2 as av2_metrics
 
     scene = av2.read_scenario(str(PARQUET), str(MAP_JSON))
     batch = collate([build_graph(scene, CFG)])

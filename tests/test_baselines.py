@@ -13,10 +13,11 @@ import pytest
 
 from configs import default, mlp_baseline, tiny
 from configs import interaction as interaction_config
-from hdgt_jax import evaluation, experiment, run_config, training
-from hdgt_jax.data import export
+from hdgt_jax import evaluation, run_config, train_loop, training
+from hdgt_jax.data.simulators import dataset_export
+from hdgt_jax.model import baselines
+from hdgt_jax.model.baselines import MLPBaseline
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.model.mlp_baseline import MLPBaseline
 from tests.conftest import run_script
 
 
@@ -39,7 +40,7 @@ def mlp_run(tmp_path_factory, subprocess_env):
     model, by ``evaluate.py --baseline mlp`` and as ``baseline="constant_velocity"``."""
     config = _tiny_mlp_config()
     workdir = tmp_path_factory.mktemp("mlp") / "run"
-    experiment.train_and_evaluate(config, str(workdir))
+    train_loop.train_and_evaluate(config, str(workdir))
     evaluation.evaluate(config, str(workdir), progress=False)  # eval/val_latest.json
     evaluation.evaluate(config, str(workdir), baseline="constant_velocity", progress=False)
     proc = run_script("evaluate.py", f"--workdir={workdir}", "--baseline=mlp", env=subprocess_env)
@@ -99,7 +100,7 @@ def test_constant_velocity_trajectories_keep_the_last_velocity(mlp_run):
     config, workdir = mlp_run
     _, cached = run_config.load_split(config, str(workdir), "val", progress=False)
     graph = training.first_scene(cached.batch(np.arange(1)))
-    traj, logits = evaluation.ConstantVelocity(dt=0.1).apply({"params": {}}, graph)
+    traj, logits = baselines.ConstantVelocity(dt=0.1).apply({"params": {}}, graph)
     vel = np.asarray(graph.agent_hist[:, -1, 2:4])
     steps = 0.1 * np.arange(1, graph.agent_future.shape[-2] + 1)
     np.testing.assert_allclose(traj[:, 0], steps[None, :, None] * vel[:, None], rtol=1e-6)
@@ -156,7 +157,7 @@ def test_constant_velocity_baseline_scores_the_benchmark_set_of_a_dataset(tmp_pa
     """On INTERACTION-format files (an export of synthetic scenes) the baseline JSON carries
     the INTERACTION metric set, scored at K = 1 on the same targets."""
     data = tmp_path / "interaction"
-    export.export_interaction(
+    dataset_export.export_interaction(
         str(data), num_scenes=1, num_val_scenes=3, num_scenarios=1, progress=False
     )
     config = interaction_config.get_config()

@@ -1,5 +1,5 @@
 """The benchmark's reference workload W has exactly the real counts it claims (no timings
-here: speed numbers come from ``python -m hdgt_jax.benchmark``)."""
+here: speed numbers come from ``python -m hdgt_jax.commands.benchmark``)."""
 
 import ctypes
 import gc
@@ -8,21 +8,23 @@ import sys
 import numpy as np
 import pytest
 
-from hdgt_jax import benchmark, host_memory
-from hdgt_jax.types import AgentType, EdgeType, collate
+from hdgt_jax import host_memory
+from hdgt_jax.batch import collate
+from hdgt_jax.enums import AgentType, EdgeType
+from hdgt_jax.timing import harness, workload
 from tests import graph_factory as gf
 
 
 def test_w_scene_has_the_reference_node_and_edge_counts_within_its_padding():
-    cfg = benchmark.w_graph_config()
-    g = benchmark.w_graph(0, cfg)
+    cfg = workload.w_graph_config()
+    g = workload.w_graph(0, cfg)
     g.validate()
     assert int(g.agent_mask.sum()) == 64 and int(g.agent_is_target.sum()) == 8
     types = g.agent_type[g.agent_mask]
-    assert {t: int((types == t).sum()) for t in benchmark.W_AGENTS} == benchmark.W_AGENTS
+    assert {t: int((types == t).sum()) for t in workload.W_AGENTS} == workload.W_AGENTS
     assert int(g.lane_mask.sum()) == 200 and int(g.sign_mask.sum()) == 40
     assert g.agent_hist.shape[-2] == 11 and g.agent_future.shape[-2] == 80
-    for name, count in benchmark.W_EDGES.items():
+    for name, count in workload.W_EDGES.items():
         es = g.edges[name]
         assert int(es.mask.sum()) == count, name
         et = EdgeType(name)
@@ -30,7 +32,7 @@ def test_w_scene_has_the_reference_node_and_edge_counts_within_its_padding():
         assert (es.src[es.mask] < n_src).all(), name  # sources are real nodes
         # Padding ~10 % above the mean in-degree: nothing is cut.
         assert int(g.num_truncated[name]) == 0, name
-    assert sum(benchmark.W_EDGES.values()) == 7278
+    assert sum(workload.W_EDGES.values()) == 7278
     a2a = g.edges["agent2agent"]
     assert (a2a.src[:64, 0] == np.arange(64)).all()  # the self-loops
     assert cfg.max_agents >= 64 and cfg.max_lanes >= 200 and cfg.max_signs >= 40
@@ -38,10 +40,10 @@ def test_w_scene_has_the_reference_node_and_edge_counts_within_its_padding():
 
 
 def test_padding_efficiency_counts_real_over_padded_slots():
-    batch = collate([benchmark.w_graph(s) for s in range(2)])
-    eff = benchmark.padding_efficiency(batch)
+    batch = collate([workload.w_graph(s) for s in range(2)])
+    eff = harness.padding_efficiency(batch)
     assert eff["real_edges_per_scene"] == 7278
-    cfg = benchmark.w_graph_config()
+    cfg = workload.w_graph_config()
     assert eff["agent"] == pytest.approx(64 / cfg.max_agents)
     assert eff["lane2agent"] == pytest.approx(
         1886 / (cfg.max_agents * cfg.max_in_edges["lane2agent"])
@@ -50,19 +52,19 @@ def test_padding_efficiency_counts_real_over_padded_slots():
 
 def test_unknown_workload_is_a_clear_error():
     with pytest.raises(ValueError, match="not W, synthetic or an existing config file"):
-        benchmark.workload("nope.py")
+        workload.workload("nope.py")
 
 
 def test_train_step_flops_count_every_scanned_layer():
     """XLA's cost analysis counts a scanned body once; the benchmark counts the unrolled
     layers, so 4 layers (2 of them scanned) cost more than 3 and less than twice 3."""
-    config = benchmark.workload("synthetic").model_config.copy_and_resolve_references()
+    config = workload.workload("synthetic").model_config.copy_and_resolve_references()
     config.hidden, config.num_heads = 16, 2
     batch = gf.random_batch([0, 1])
     flops = {}
     for layers in (3, 4):
         config.num_layers = layers
-        flops[layers] = benchmark.train_step_flops(config, gf.Sizes().future, batch)
+        flops[layers] = harness.train_step_flops(config, gf.Sizes().future, batch)
     assert flops[3] < flops[4] < 2 * flops[3]
 
 

@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from hdgt_jax.benchmark_metrics import METRIC_SETS, argoverse2, interaction, waymo
-from hdgt_jax.benchmark_metrics._common import check_rows
+from hdgt_jax.leaderboard import METRIC_SETS, argoverse2, interaction, waymo
+from hdgt_jax.leaderboard._common import check_rows
 
 # ----------------------------------------------------------------------------- inputs
 

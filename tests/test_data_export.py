@@ -1,4 +1,4 @@
-"""``python -m hdgt_jax.data.export --format interaction``: synthetic scenes written in the
+"""``hdgt-export-dataset --format interaction``: synthetic scenes written in the
 INTERACTION challenge layout and read back by the INTERACTION loader (a round trip).
 
 Precision of the round trip: the track CSVs hold 3 decimals, so positions, velocities, yaw and
@@ -20,8 +20,10 @@ import os
 import numpy as np
 import pytest
 
-from hdgt_jax.data import export, interaction, lanelet_map, synthetic
-from hdgt_jax.types import AgentType, Lane, LaneType, SignType
+from hdgt_jax.data.datasets import interaction, lanelet_map
+from hdgt_jax.data.simulators import dataset_export, synthetic
+from hdgt_jax.enums import AgentType, LaneType, SignType
+from hdgt_jax.scene import Lane
 from tests.conftest import run_script
 
 NUM_TRAIN, NUM_VAL, NUM_SCENARIOS = 8, 3, 2
@@ -30,14 +32,14 @@ OSM_PRECISION = 1e-5  # m; lat/lon with 11 decimals hold about 1e-6 m
 CENTERLINE_TOLERANCE = 0.01  # m; see the module docstring
 
 
-@pytest.fixture(scope="module", params=export.SIMULATORS)
+@pytest.fixture(scope="module", params=dataset_export.SIMULATORS)
 def exported(request, tmp_path_factory, subprocess_env):
     """(directory, export.json) of a small export through the command line, of each
     simulator."""
     out = tmp_path_factory.mktemp("export") / "interaction"
     proc = run_script(
         "-m",
-        "hdgt_jax.data.export",
+        "hdgt_jax.commands.export_dataset",
         "--format=interaction",
         f"--simulator={request.param}",
         f"--out={out}",
@@ -55,7 +57,7 @@ def exported(request, tmp_path_factory, subprocess_env):
 def _pairs(out, manifest, split: str):
     """(loaded scene, generated scene moved like the export, case) for every case of a split."""
     source = interaction.open_split(str(out), split, 0)
-    stream = export.scene_source(
+    stream = dataset_export.scene_source(
         manifest["simulator"],
         split,
         manifest["num_scenes"][split],
@@ -69,20 +71,20 @@ def _pairs(out, manifest, split: str):
         case = cases[(scene.meta["scenario"], scene.meta["case_id"])]
         generated = stream[case["scene_index"]]
         assert generated.scene_id == case["scene_id"]
-        yield scene, export.translated(generated, np.asarray(case["offset"])), case
+        yield scene, dataset_export.translated(generated, np.asarray(case["offset"])), case
 
 
 def test_layout_files_and_cases(exported):
     out, manifest = exported
-    scenarios = [export.SCENARIO_NAME.format(j) for j in range(NUM_SCENARIOS)]
+    scenarios = [dataset_export.SCENARIO_NAME.format(j) for j in range(NUM_SCENARIOS)]
     assert sorted(os.listdir(out / "maps")) == [f"{s}.osm" for s in scenarios]
-    for split in export.SPLITS:
+    for split in dataset_export.SPLITS:
         assert sorted(os.listdir(out / split)) == [f"{s}_{split}.csv" for s in scenarios]
         header = (out / split / f"{scenarios[0]}_{split}.csv").read_text().splitlines()[0]
-        assert header.split(",") == list(export.CSV_COLUMNS)
+        assert header.split(",") == list(dataset_export.CSV_COLUMNS)
     for scenario in scenarios:
         lanelet_map.load_map(str(out / "maps" / f"{scenario}.osm"))  # raises on lanelet2 errors
-    written = {s: [c for c in manifest["cases"] if c["split"] == s] for s in export.SPLITS}
+    written = {s: [c for c in manifest["cases"] if c["split"] == s] for s in dataset_export.SPLITS}
     num = {"train": NUM_TRAIN, "val": NUM_VAL}
     for split, cases in written.items():
         assert len(cases) + len(manifest["skipped"][split]) == num[split]
@@ -95,7 +97,7 @@ def test_layout_files_and_cases(exported):
 
 def test_tracks_round_trip_within_csv_precision(exported):
     out, manifest = exported
-    for split in export.SPLITS:
+    for split in dataset_export.SPLITS:
         for scene, generated, _ in _pairs(out, manifest, split):
             got, want = scene.agents, generated.agents
             order = np.argsort(want.ids, kind="stable")
@@ -134,10 +136,10 @@ def test_tracks_round_trip_within_csv_precision(exported):
 def test_map_round_trip_lanes_topology_and_signs(exported):
     out, manifest = exported
     assert manifest["lost_relations"] == {}
-    written_signs = {int(t) for t in export.WAY_TAGS} | {int(SignType.CROSSWALK)}
-    for split in export.SPLITS:
+    written_signs = {int(t) for t in dataset_export.WAY_TAGS} | {int(SignType.CROSSWALK)}
+    for split in dataset_export.SPLITS:
         for scene, generated, case in _pairs(out, manifest, split):
-            base = export.tile_ids(case["tile"])
+            base = dataset_export.tile_ids(case["tile"])
             lanes = {x.id - base: x for x in scene.lanes if base <= x.id < base + 50_000}
             assert sorted(lanes) == sorted(x.id for x in generated.lanes)
             for want in generated.lanes:
@@ -150,12 +152,16 @@ def test_map_round_trip_lanes_topology_and_signs(exported):
                     ), (want.id, name)
                 ends = np.linalg.norm(got.centerline[[0, -1]] - want.centerline[[0, -1]], axis=1)
                 assert ends.max() < CENTERLINE_TOLERANCE
-                far = max(export._segment_distance(p, want.centerline) for p in got.centerline)
-                near = max(export._segment_distance(p, got.centerline) for p in want.centerline)
+                far = max(
+                    dataset_export._segment_distance(p, want.centerline) for p in got.centerline
+                )
+                near = max(
+                    dataset_export._segment_distance(p, got.centerline) for p in want.centerline
+                )
                 assert max(far, near) < CENTERLINE_TOLERANCE, want.id
             signs = {x.id: x for x in scene.signs}
             for index, want in enumerate(generated.signs):
-                sign_id = base + export.SIGN_ID_OFFSET + index
+                sign_id = base + dataset_export.SIGN_ID_OFFSET + index
                 if want.sign_type not in written_signs:
                     assert sign_id not in signs
                     continue
@@ -173,7 +179,7 @@ def test_map_round_trip_lanes_topology_and_signs(exported):
 
 
 def test_track_to_predict_column_carries_the_generator_targets(tmp_path):
-    manifest = export.export_interaction(
+    manifest = dataset_export.export_interaction(
         str(tmp_path),
         num_scenes=3,
         num_val_scenes=1,
@@ -191,17 +197,17 @@ def test_track_to_predict_column_carries_the_generator_targets(tmp_path):
 def test_bad_arguments_are_clear_errors(tmp_path, exported):
     out, _ = exported
     with pytest.raises(ValueError, match=r"already holds an export"):
-        export.export_interaction(str(out), num_scenes=1, num_val_scenes=1)
+        dataset_export.export_interaction(str(out), num_scenes=1, num_val_scenes=1)
     with pytest.raises(ValueError, match=r"--preset='waymo'.*11 \+ 80 steps.*10 \+ 30"):
-        export.export_interaction(
+        dataset_export.export_interaction(
             str(tmp_path / "w"), num_scenes=1, num_val_scenes=1, preset="waymo"
         )
     with pytest.raises(ValueError, match=r"unknown synthetic preset 'nope'"):
-        export.export_interaction(
+        dataset_export.export_interaction(
             str(tmp_path / "n"), num_scenes=1, num_val_scenes=1, preset="nope"
         )
     with pytest.raises(ValueError, match=r"--num-scenes, --num-val-scenes and --num-scenarios"):
-        export.export_interaction(str(tmp_path / "z"), num_scenes=0, num_val_scenes=1)
+        dataset_export.export_interaction(str(tmp_path / "z"), num_scenes=0, num_val_scenes=1)
     assert not os.path.exists(tmp_path / "w") and not os.path.exists(tmp_path / "n")
 
 
@@ -221,11 +227,13 @@ def test_relations_the_geometry_cannot_carry_are_listed_never_invented(tmp_path)
         lane(4, 20.5, 40, 0.0, prev=(1,)),
     )
     scene = dataclasses.replace(synthetic.make_scene(0), lanes=lanes, signs=())
-    writer = export._MapWriter(itertools.count(export.tile_ids(1)))
-    lost = export.add_tile(writer, scene, 0, {"lane_light_states": 0, "stop_controlled_lanes": 0})
+    writer = dataset_export._MapWriter(itertools.count(dataset_export.tile_ids(1)))
+    lost = dataset_export.add_tile(
+        writer, scene, 0, {"lane_light_states": 0, "stop_controlled_lanes": 0}
+    )
     assert sorted(lost) == [[1, "next", 4], [2, "right", 3], [3, "left", 2], [4, "prev", 1]]
     writer.write(str(tmp_path / "map.osm"))
-    base = export.tile_ids(0)
+    base = dataset_export.tile_ids(0)
     loaded = {x.id - base: x for x in lanelet_map.load_map(str(tmp_path / "map.osm")).lanes}
     relations = {
         k: {n: tuple(o - base for o in getattr(x, n)) for n in ("left", "right", "next", "prev")}

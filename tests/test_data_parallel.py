@@ -21,8 +21,7 @@ import jax
 import numpy as np
 
 from configs import tiny
-from hdgt_jax import experiment, run_config, training
-from hdgt_jax.data import pipeline
+from hdgt_jax import run_config, sharding, train_loop, training
 
 assert jax.device_count() == 2, jax.devices()
 config = tiny.get_config()
@@ -37,10 +36,10 @@ params = jax.tree.map(lambda s: rng.normal(0.0, 0.2, s.shape).astype(s.dtype), s
 train_step = training.make_train_step()
 out = {}
 for n in (1, 2):
-    mesh = pipeline.make_mesh(jax.devices()[:n])
+    mesh = sharding.make_mesh(jax.devices()[:n])
     state = training.TrainState.create(apply_fn=model.apply, params=params, tx=tx)
-    state = pipeline.replicate(state, mesh)
-    sharded = pipeline.shard_batch(batch, mesh)
+    state = sharding.replicate(state, mesh)
+    sharded = sharding.shard_batch(batch, mesh)
     rows = sorted(s.data.shape[0] for s in sharded.agent_hist.addressable_shards)
     new, metrics = train_step(state, sharded, jax.random.key(1))
     replicated = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(new.params))
@@ -52,12 +51,12 @@ diff = max(float(np.abs(a - b).max()) for a, b in
            zip(jax.tree.leaves(out[1][0]), jax.tree.leaves(out[2][0])))
 errors = []
 try:
-    pipeline.shard_batch(split.batch(np.arange(3)), pipeline.make_mesh())
+    sharding.shard_batch(split.batch(np.arange(3)), sharding.make_mesh())
 except ValueError as e:
     errors.append(str(e))
 config.train.batch_size = 3
 try:
-    experiment.train_and_evaluate(config, sys.argv[1])
+    train_loop.train_and_evaluate(config, sys.argv[1])
 except ValueError as e:
     errors.append(str(e))
 print(json.dumps({

@@ -13,10 +13,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from hdgt_jax import evaluation, experiment, run_config
-from hdgt_jax.data import argoverse2, interaction, pipeline, waymo
+from hdgt_jax import evaluation, run_config, train_loop
+from hdgt_jax.commands.inspect_data import coverage
+from hdgt_jax.data.cache import records
+from hdgt_jax.data.datasets import argoverse2, interaction, waymo
 from hdgt_jax.data.graph import build_graph
-from hdgt_jax.data.inspect import coverage
 from tests.scene_factory import transform_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,13 +151,13 @@ def test_real_scene_graphs_do_not_change_when_the_scene_is_far_from_the_map_orig
     kwargs = {"map_path": str(path.with_suffix(".osm"))} if dataset == "interaction" else {}
     scene = next(module.scenes_from_path(str(path), **kwargs))
     cfg = _graph_config(dataset, module.NUM_HISTORY, module.NUM_FUTURE)
-    base = pipeline.graph_to_arrays(build_graph(scene, cfg))
+    base = records.graph_to_arrays(build_graph(scene, cfg))
     for shift in (1e3, 1e6, 1e7):
         far = build_graph(transform_scene(scene, 0.0, (shift, -shift)), cfg)
         np.testing.assert_allclose(
             far.scene_origin - base["scene_origin"], [shift, -shift], rtol=0, atol=1e-6
         )
-        for key, value in pipeline.graph_to_arrays(far).items():
+        for key, value in records.graph_to_arrays(far).items():
             if key == "scene_origin":
                 continue
             if value.dtype.kind == "f":
@@ -235,14 +236,14 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     config = importlib.import_module(f"configs.{dataset}").get_config()
     config = _tiny(config, DATA_DIRS[dataset](tmp_path / "data"))
     workdir = tmp_path / "run"
-    experiment.train_and_evaluate(config, str(workdir))
+    train_loop.train_and_evaluate(config, str(workdir))
     result = evaluation.evaluate(config, str(workdir), split="val", progress=False)
     out = capsys.readouterr().out
     assert f"{dataset} benchmark metrics" in out
     assert result["num_targets"] == VAL_TARGETS[dataset]
     bench = result["benchmark"]
     assert bench["dataset"] == dataset and bench["selection"]["minADE"]
-    headline = importlib.import_module(f"hdgt_jax.benchmark_metrics.{dataset}").HEADLINE
+    headline = importlib.import_module(f"hdgt_jax.leaderboard.{dataset}").HEADLINE
     for key in headline:
         assert np.isfinite(bench["metrics"][key]), key
     if dataset == "waymo":  # overlaps with every object of the scenario, soft mAP

@@ -18,8 +18,8 @@ import orbax.checkpoint as ocp
 import pytest
 
 from configs import mlp_baseline, tiny
-from hdgt_jax import evaluation, experiment
-from hdgt_jax.data import pipeline
+from hdgt_jax import evaluation, train_loop
+from hdgt_jax.data.cache import store as cache_store
 from tests.conftest import run_script
 
 REPO = Path(__file__).resolve().parents[1]
@@ -99,7 +99,7 @@ def test_evaluate_writes_metrics_and_predictions(trained):
 
     pred = np.load(workdir / "eval" / "val_best.npz")
     config = tiny.get_config()
-    val = pipeline.load_cache(next((workdir / "cache").glob("val-*")).as_posix())
+    val = cache_store.load_cache(next((workdir / "cache").glob("val-*")).as_posix())
     num_targets = int(val.arrays["agent_is_target"].sum())
     k, f = config.model.num_modes, 30
     assert pred["trajectories"].shape == (num_targets, k, f, 2)
@@ -118,7 +118,7 @@ def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
     config.data.max_agents = 7
     config.train.num_steps = 12  # allowed: extends the run
     with pytest.raises(ValueError, match="cannot resume") as err:
-        experiment.train_and_evaluate(config, str(workdir))
+        train_loop.train_and_evaluate(config, str(workdir))
     message = str(err.value)
     assert "2 field(s)" in message
     assert "model.hidden: 16 -> 32" in message and "data.max_agents: 6 -> 7" in message
@@ -156,7 +156,7 @@ def test_missing_or_empty_data_dir_is_a_clear_error(tmp_path, make_dir):
     config.data.data_dir = str(data_dir)
     reason = "is empty" if make_dir else "does not exist"
     with pytest.raises(ValueError, match=f"data.data_dir '{data_dir}'.*{reason}"):
-        experiment.train_and_evaluate(config, str(tmp_path / "run"))
+        train_loop.train_and_evaluate(config, str(tmp_path / "run"))
 
 
 def test_evaluate_refuses_another_model(trained):
@@ -171,7 +171,7 @@ def test_interval_fields_are_checked(tmp_path):
     config = tiny.get_config()
     config.train.eval_every = 0
     with pytest.raises(ValueError, match="train.eval_every must be >= 1, got 0"):
-        experiment.train_and_evaluate(config, str(tmp_path / "run"))
+        train_loop.train_and_evaluate(config, str(tmp_path / "run"))
 
 
 def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
@@ -180,13 +180,13 @@ def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
     # The map-free MLP on the tiny data. The limit is set to end 10 s after the first step
     # (whatever the start-up took on a loaded machine); the unit test above covers a limit
     # counted from the start.
-    first_step_done = experiment._TimeLimit.first_step_done
+    first_step_done = train_loop._TimeLimit.first_step_done
 
     def ten_seconds_after_the_first_step(self, step):
-        self.deadline = experiment.time.monotonic() + 10.0
+        self.deadline = train_loop.time.monotonic() + 10.0
         first_step_done(self, step)
 
-    monkeypatch.setattr(experiment._TimeLimit, "first_step_done", ten_seconds_after_the_first_step)
+    monkeypatch.setattr(train_loop._TimeLimit, "first_step_done", ten_seconds_after_the_first_step)
     workdir, _, _ = trained
     config = tiny.get_config()
     config.model = mlp_baseline.get_config().model
@@ -200,7 +200,7 @@ def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
     config.train.checkpoint_every = 100_000
     config.train.num_eval_plot_scenes = 0
     run = tmp_path / "timed"
-    state = experiment.train_and_evaluate(config, str(run))
+    state = train_loop.train_and_evaluate(config, str(run))
     stopped_at = int(state.step)
     assert 50 < stopped_at < total
     assert _steps(run) == [stopped_at]
@@ -218,11 +218,11 @@ def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
 
 def test_time_limit_schedule_follows_the_clock(monkeypatch):
     now = [100.0]
-    monkeypatch.setattr(experiment.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(train_loop.time, "monotonic", lambda: now[0])
     config = tiny.get_config()
-    assert experiment._TimeLimit.from_config(config.train, 0.0, 100) is None  # off by default
+    assert train_loop._TimeLimit.from_config(config.train, 0.0, 100) is None  # off by default
     config.train.time_limit_minutes = 1.0
-    limit = experiment._TimeLimit.from_config(config.train, 100.0, 1000)
+    limit = train_loop._TimeLimit.from_config(config.train, 100.0, 1000)
     now[0] = 120.0  # data preparation and compilation took 20 s of the 60
     assert limit.count(0) == 0  # the steps count until the first step is done
     limit.first_step_done(1)

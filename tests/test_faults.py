@@ -26,8 +26,9 @@ import orbax.checkpoint as ocp
 import pytest
 
 from configs import tiny
-from hdgt_jax import experiment, run_config
-from hdgt_jax.data import pipeline
+from hdgt_jax import run_config, train_loop
+from hdgt_jax.data.cache import build as cache_build
+from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.logging_utils import read_metrics
 from hdgt_jax.workdir_lock import LOCK_FILE, WorkdirInUseError, WorkdirLock
 from tests.conftest import run_script
@@ -183,7 +184,7 @@ def test_a_held_workdir_refuses_a_second_run_before_writing_anything(tmp_path):
     workdir.mkdir()
     with WorkdirLock(str(workdir)):
         with pytest.raises(WorkdirInUseError, match=f"in use by pid {os.getpid()}"):
-            experiment.train_and_evaluate(tiny.get_config(), str(workdir))
+            train_loop.train_and_evaluate(tiny.get_config(), str(workdir))
     assert sorted(p.name for p in workdir.iterdir()) == [LOCK_FILE]
 
 
@@ -203,7 +204,7 @@ def test_a_damaged_cache_is_named_and_rebuilt(tmp_path, damage):
     config.data.shard_size = 2
     source = run_config.scene_source(config, "val")
     cfg = run_config.graph_config(config.data, source.num_history, source.num_future)
-    first = pipeline.preprocess(
+    first = cache_build.preprocess(
         source, cfg, str(tmp_path), split="val", shard_size=2, progress=False
     )
     written = dict(first.arrays)  # read now: the rebuild below replaces the same files
@@ -215,19 +216,19 @@ def test_a_damaged_cache_is_named_and_rebuilt(tmp_path, damage):
         data[200] ^= 0xFF  # inside the first scene record (the file ends in padding)
         shard.write_bytes(bytes(data))
     else:
-        manifest = Path(first.directory) / pipeline.MANIFEST
+        manifest = Path(first.directory) / cache_store.MANIFEST
         manifest.write_text(manifest.read_text()[:50])
-    culprit = pipeline.MANIFEST if damage == "manifest" else "shard_00001.array_record"
-    with pytest.raises(pipeline.DamagedCacheError, match=culprit):
-        pipeline.load_cache(first.directory)
+    culprit = cache_store.MANIFEST if damage == "manifest" else "shard_00001.array_record"
+    with pytest.raises(cache_store.DamagedCacheError, match=culprit):
+        cache_store.load_cache(first.directory)
     if damage == "flip":
         # Opened without the SHA-256 pass, the damaged scene is still caught when read.
-        unverified = pipeline.load_cache(first.directory, verify=False)
+        unverified = cache_store.load_cache(first.directory, verify=False)
         unverified.scene(0)  # shard 0 is intact
-        with pytest.raises(pipeline.DamagedCacheError, match=f"{culprit}: record"):
+        with pytest.raises(cache_store.DamagedCacheError, match=f"{culprit}: record"):
             unverified.batch(np.array([2, 3]))
     messages: list[str] = []
-    again = pipeline.preprocess(
+    again = cache_build.preprocess(
         source, cfg, str(tmp_path), split="val", shard_size=2, progress=False, log=messages.append
     )
     assert any(culprit in m and "rebuilding" in m for m in messages), messages
@@ -241,10 +242,10 @@ def test_config_errors_come_before_anything_is_written(tmp_path):
     config.optim.warmup_epochs = 5.0  # 15 steps of warm-up in an 8-step run
     workdir = tmp_path / "run"
     with pytest.raises(ValueError, match=r"optim.warmup_epochs=5.0 is 15 steps"):
-        experiment.train_and_evaluate(config, str(workdir))
+        train_loop.train_and_evaluate(config, str(workdir))
     assert not workdir.exists()
     with pytest.raises(ValueError, match="--workdir is empty"):
-        experiment.train_and_evaluate(tiny.get_config(), "")
+        train_loop.train_and_evaluate(tiny.get_config(), "")
 
 
 def test_expected_errors_are_one_line_without_a_traceback(tmp_path):

@@ -12,22 +12,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hdgt_jax.batch import collate
 from hdgt_jax.data import graph as graph_module
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.enums import AGENT_FEATURES, EDGE_TYPES, AgentType, BoundaryType, EdgeType
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import (
-    AGENT_FEATURES,
-    EDGE_TYPES,
-    Agents,
-    AgentType,
-    BoundaryType,
-    EdgeType,
-    Lane,
-    Scene,
-    collate,
-)
+from hdgt_jax.scene import Agents, Lane, Scene
 from tests.scene_factory import random_scene, transform_scene
 
 SMALL = GraphConfig(
@@ -291,7 +283,7 @@ def test_targets_beyond_max_targets_are_an_error_and_the_bound_changes_no_graph(
 
 
 def test_max_targets_is_in_the_cache_key_only_when_set():
-    from hdgt_jax.data.cache import cache_key
+    from hdgt_jax.data.cache.store import cache_key
 
     class Source:
         def describe(self):
@@ -807,7 +799,7 @@ def _fully_connected(cfg: GraphConfig) -> GraphConfig:
 
 def _fixture_scene() -> Scene:
     """The real AV2 scene of the INTERACTION-layout fixture (32 agents, 71 lanes, 51 signs)."""
-    from hdgt_jax.data import interaction
+    from hdgt_jax.data.datasets import interaction
 
     csv, osm = _INTERACTION / "av2_0a1e6f0a.csv", _INTERACTION / "av2_0a1e6f0a.osm"
     (scene,) = interaction.scenes_from_path(str(csv), map_path=str(osm))
@@ -949,7 +941,7 @@ def test_fully_connected_lane_slots_ignore_the_topology():
 def test_semantic_edges_is_a_config_field_and_part_of_the_cache_key():
     from configs import default
     from hdgt_jax import run_config
-    from hdgt_jax.data.cache import cache_key
+    from hdgt_jax.data.cache.store import cache_key
 
     config = default.get_config()
     assert run_config.graph_config(config.data, 10, 30).semantic_edges is True

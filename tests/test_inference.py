@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hdgt_jax.batch import Prediction, collate
 from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.model.hdgt import HDGT
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import Prediction, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()

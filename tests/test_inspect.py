@@ -8,17 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hdgt_jax.data import inspect
+from hdgt_jax.commands import inspect_data
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.types import EDGE_TYPES
+from hdgt_jax.enums import EDGE_TYPES
 from hdgt_jax.viz import save_graph_plot
 from tests.scene_factory import random_scene
 
 
 def test_inspect_prints_one_json_line_per_scene_and_plots(tmp_path, capsys):
     png = tmp_path / "scene.png"
-    inspect.main(["--num-scenes", "3", "--max-agents", "8", "--plot", str(png)])
+    inspect_data.main(["--num-scenes", "3", "--max-agents", "8", "--plot", str(png)])
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3
     rows = [json.loads(line) for line in lines]
@@ -60,7 +60,7 @@ REAL_PATHS = {
 def test_inspect_reads_every_dataset_with_its_config_padding_and_plots(dataset, tmp_path, capsys):
     plots = tmp_path / "plots"
     args = ["--dataset", dataset, *REAL_PATHS[dataset], "--config", f"configs/{dataset}.py"]
-    inspect.main([*args, "--coverage", "--plot", str(plots)])
+    inspect_data.main([*args, "--coverage", "--plot", str(plots)])
     out = capsys.readouterr().out.strip().splitlines()
     row = json.loads(out[0])
     assert row["num_targets"] >= 1 and row["num_lanes"] > 50
@@ -79,11 +79,11 @@ def test_inspect_errors_name_the_file_in_one_line(tmp_path, capsys):
     bad = tmp_path / "broken.tfrecord"
     bad.write_bytes(b"\x05\x00\x00")
     with pytest.raises(SystemExit) as exit_info:
-        inspect.main(["--dataset", "waymo", str(bad)])
+        inspect_data.main(["--dataset", "waymo", str(bad)])
     assert exit_info.value.code == 1
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line.startswith("error: ") and "broken.tfrecord" in line
     with pytest.raises(ValueError, match="broken.tfrecord"):  # the traceback, on request
-        inspect.main(["--dataset", "waymo", str(bad), "--verbosity", "1"])
+        inspect_data.main(["--dataset", "waymo", str(bad), "--verbosity", "1"])
     with pytest.raises(SystemExit, match="--num-scenes must be >= 1, got 0"):
-        inspect.main(["--dataset", "synthetic", "--num-scenes", "0"])
+        inspect_data.main(["--dataset", "synthetic", "--num-scenes", "0"])

@@ -13,10 +13,10 @@ import shutil
 import numpy as np
 import pytest
 
-from hdgt_jax.data import interaction, interaction_csv, lanelet_map
+from hdgt_jax.data.datasets import interaction, interaction_csv, lanelet_map
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.types import AgentType, LaneType, SignType
+from hdgt_jax.enums import AgentType, LaneType, SignType
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
 DIR = FIXTURES / "interaction"

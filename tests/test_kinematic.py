@@ -1,4 +1,5 @@
-"""The independent kinematic simulator (``hdgt_jax.data.kinematic``): reproducible streams,
+"""The independent kinematic simulator (``hdgt_jax.data.simulators.kinematic``): reproducible
+streams,
 valid scenes, consistent lane topology and physically plausible tracks. Its export in the
 INTERACTION layout round-trips in ``test_data_export.py``."""
 
@@ -9,8 +10,8 @@ import functools
 import numpy as np
 import pytest
 
-from hdgt_jax.data import kinematic
-from hdgt_jax.types import AgentType
+from hdgt_jax.data.simulators import kinematic
+from hdgt_jax.enums import AgentType
 
 NUM = 24
 

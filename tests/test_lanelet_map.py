@@ -14,9 +14,9 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from hdgt_jax.data import interaction, lanelet_map
+from hdgt_jax.data.datasets import interaction, lanelet_map
 from hdgt_jax.data.polylines import arc_length
-from hdgt_jax.types import BoundaryType, LaneType, SignType
+from hdgt_jax.enums import BoundaryType, LaneType, SignType
 from tests.scene_factory import random_scene
 
 lanelet2 = pytest.importorskip("lanelet2")

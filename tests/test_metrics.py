@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdgt_jax import metrics
-from hdgt_jax.types import AgentType
+from hdgt_jax.enums import AgentType
 
 B, A, K, F = 3, 5, 4, 6
 accumulate = jax.jit(metrics.accumulate, static_argnames="miss_threshold_m")

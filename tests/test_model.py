@@ -22,13 +22,14 @@ from hypothesis import strategies as st
 
 from configs import waymo as waymo_config
 from hdgt_jax import run_config
+from hdgt_jax.batch import collate
+from hdgt_jax.enums import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType
 from hdgt_jax.losses import winner_take_all_loss
 from hdgt_jax.model import batching
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, PointNet, SignEncoder
 from hdgt_jax.model.hdgt import HDGT, apply_pose, fixed_frame_origin, layer_runs, transform_hist
 from hdgt_jax.model.hdgt_layer import RelationBlock, RelationInputs
 from hdgt_jax.model.layers import Dense, LayerNorm, SplitDense, bf16_matmul, layer_norm
-from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, AgentType, EdgeType, collate
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes()

@@ -13,8 +13,13 @@ import jax
 import numpy as np
 import pytest
 
-from hdgt_jax.data import cache_format, input_pipeline, pipeline
+from hdgt_jax.data import feeding, train_input
 from hdgt_jax.data import graph as graph_lib
+from hdgt_jax.data.cache import build as cache_build
+from hdgt_jax.data.cache import records
+from hdgt_jax.data.cache import records as cache_format
+from hdgt_jax.data.cache import store as cache_store
+from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from tests.scene_factory import random_scene
@@ -46,7 +51,7 @@ class RandomSource:
 def cached(tmp_path_factory):
     cache_dir = str(tmp_path_factory.mktemp("cache"))
     messages = []
-    split = pipeline.preprocess(
+    split = cache_build.preprocess(
         RandomSource(7),
         GRAPH,
         cache_dir,
@@ -87,7 +92,7 @@ def test_second_call_reuses_the_cache_without_building(cached, monkeypatch):
 
     monkeypatch.setattr(graph_lib, "build_graph", fail)
     messages = []
-    again = pipeline.preprocess(
+    again = cache_build.preprocess(
         RandomSource(7), GRAPH, cache_dir, split="train", log=messages.append, progress=False
     )
     assert again.directory == split.directory
@@ -96,13 +101,13 @@ def test_second_call_reuses_the_cache_without_building(cached, monkeypatch):
 
 
 def test_cache_key_follows_source_and_graph_config():
-    base = pipeline.cache_key(RandomSource(7), GRAPH)
-    assert base == pipeline.cache_key(RandomSource(7), GraphConfig(**dataclasses.asdict(GRAPH)))
-    assert base != pipeline.cache_key(RandomSource(8), GRAPH)
-    assert base != pipeline.cache_key(RandomSource(7, seed=1), GRAPH)
-    assert base != pipeline.cache_key(RandomSource(7), dataclasses.replace(GRAPH, max_agents=7))
+    base = cache_store.cache_key(RandomSource(7), GRAPH)
+    assert base == cache_store.cache_key(RandomSource(7), GraphConfig(**dataclasses.asdict(GRAPH)))
+    assert base != cache_store.cache_key(RandomSource(8), GRAPH)
+    assert base != cache_store.cache_key(RandomSource(7, seed=1), GRAPH)
+    assert base != cache_store.cache_key(RandomSource(7), dataclasses.replace(GRAPH, max_agents=7))
     edges = {**GRAPH.max_in_edges, "lane2agent": 3}
-    assert base != pipeline.cache_key(
+    assert base != cache_store.cache_key(
         RandomSource(7), dataclasses.replace(GRAPH, max_in_edges=edges)
     )
 
@@ -118,7 +123,7 @@ def test_interrupted_build_leaves_no_cache(tmp_path, monkeypatch):
 
     monkeypatch.setattr(graph_lib, "build_graph", build_then_fail)
     with pytest.raises(KeyboardInterrupt):
-        pipeline.preprocess(
+        cache_build.preprocess(
             RandomSource(7),
             GRAPH,
             str(tmp_path),
@@ -141,14 +146,14 @@ def test_padding_rows_carry_no_targets(cached):
 
 
 def _steps(split, batch_size, num, **kwargs):
-    with input_pipeline.train_iterator(split, batch_size, **kwargs) as batches:
+    with train_input.train_iterator(split, batch_size, **kwargs) as batches:
         return [(step, batch.scene_index) for step, batch in (next(batches) for _ in range(num))]
 
 
 @pytest.mark.parametrize("batch_size", [3, 7, 5])
 def test_each_epoch_covers_every_scene_once_in_a_seeded_order(cached, batch_size):
     split, _, _ = cached  # 7 scenes
-    per_epoch = pipeline.steps_per_epoch(7, batch_size)
+    per_epoch = feeding.steps_per_epoch(7, batch_size)
     run = _steps(split, batch_size, 3 * per_epoch, seed=3)
     assert [s for s, _ in run] == list(range(3 * per_epoch))
     epochs = [
@@ -168,13 +173,11 @@ def test_a_saved_iterator_state_resumes_with_exactly_the_next_batch(cached):
     split, _, _ = cached
     run = _steps(split, 3, 9, seed=5)  # 3 batches per epoch: three epochs
     for start in (1, 3, 7):
-        with input_pipeline.train_iterator(split, 3, seed=5) as batches:
+        with train_input.train_iterator(split, 3, seed=5) as batches:
             for _ in range(start):
                 next(batches)
             state = json.loads(json.dumps(batches.get_state()))  # as a checkpoint keeps it
-        with input_pipeline.train_iterator(
-            split, 3, seed=5, start_step=start, state=state
-        ) as resumed:
+        with train_input.train_iterator(split, 3, seed=5, start_step=start, state=state) as resumed:
             for step, indices in run[start:]:
                 got_step, got = next(resumed)
                 assert got_step == step
@@ -183,7 +186,7 @@ def test_a_saved_iterator_state_resumes_with_exactly_the_next_batch(cached):
     assert _steps(split, 3, 2, seed=5, start_step=4)[1][0] == 5
     np.testing.assert_array_equal(_steps(split, 3, 1, seed=5, start_step=4)[0][1], run[4][1])
     with pytest.raises(ValueError, match="resumes at step 7, the checkpoint is of step 4"):
-        input_pipeline.train_iterator(split, 3, seed=5, start_step=4, state=state)
+        train_input.train_iterator(split, 3, seed=5, start_step=4, state=state)
 
 
 def test_process_slices_tile_the_global_batch(cached):
@@ -195,20 +198,20 @@ def test_process_slices_tile_the_global_batch(cached):
             np.concatenate([p[step][1] for p in parts]), global_batch[step][1]
         )
     with pytest.raises(ValueError, match="batch size 3 must be a positive multiple of the 2"):
-        input_pipeline.train_iterator(split, 3, seed=0, process_count=2)
+        train_input.train_iterator(split, 3, seed=0, process_count=2)
 
 
 def test_loader_worker_processes_give_the_same_batches_and_resume(cached):
     split, _, _ = cached
     want = _steps(split, 3, 6, seed=1)
-    with input_pipeline.train_iterator(split, 3, seed=1, workers=1) as batches:
+    with train_input.train_iterator(split, 3, seed=1, workers=1) as batches:
         got = [next(batches) for _ in range(3)]
         state = json.loads(json.dumps(batches.get_state()))
     for (step, batch), (want_step, indices) in zip(got, want, strict=False):
         assert step == want_step
         np.testing.assert_array_equal(batch.scene_index, indices)
     jax.tree.map(np.testing.assert_array_equal, got[2][1], split.batch(want[2][1]))
-    with input_pipeline.train_iterator(
+    with train_input.train_iterator(
         split, 3, seed=1, workers=1, start_step=3, state=state
     ) as resumed:
         got = [next(resumed) for _ in range(2)]
@@ -217,7 +220,7 @@ def test_loader_worker_processes_give_the_same_batches_and_resume(cached):
         assert step == want_step
         np.testing.assert_array_equal(batch.scene_index, indices)
     # Resumed without workers (grain's state is of another pipeline): the step decides.
-    with input_pipeline.train_iterator(split, 3, seed=1, start_step=5, state=later) as resumed:
+    with train_input.train_iterator(split, 3, seed=1, start_step=5, state=later) as resumed:
         step, batch = next(resumed)
     assert step == 5
     np.testing.assert_array_equal(batch.scene_index, want[5][1])
@@ -225,20 +228,20 @@ def test_loader_worker_processes_give_the_same_batches_and_resume(cached):
 
 def test_eval_batches_one_ordered_pass(cached):
     split, _, _ = cached
-    ids = np.concatenate([b.scene_index for b in pipeline.eval_batches(split, 3)])
+    ids = np.concatenate([b.scene_index for b in feeding.eval_batches(split, 3)])
     assert ids.tolist() == [0, 1, 2, 3, 4, 5, 6, -1, -1]
-    assert len(list(pipeline.eval_batches(split, 3, limit=1))) == 1
+    assert len(list(feeding.eval_batches(split, 3, limit=1))) == 1
 
 
 def test_prefetcher_yields_in_order_and_reraises():
-    with pipeline.Prefetcher(iter(range(20)), size=3, transform=lambda x: x * 2) as items:
+    with feeding.Prefetcher(iter(range(20)), size=3, transform=lambda x: x * 2) as items:
         assert list(items) == [2 * i for i in range(20)]
 
     def broken():
         yield 1
         raise RuntimeError("loader failed")
 
-    items = pipeline.Prefetcher(broken(), size=2)
+    items = feeding.Prefetcher(broken(), size=2)
     assert next(items) == 1
     with pytest.raises(RuntimeError, match="loader failed"):
         next(items)
@@ -253,7 +256,7 @@ def test_prefetcher_close_stops_an_endless_producer():
             i += 1
 
     before = set(threading.enumerate())
-    items = pipeline.Prefetcher(endless(), size=2)
+    items = feeding.Prefetcher(endless(), size=2)
     assert next(items) == 0
     started = set(threading.enumerate()) - before
     assert started  # the producer thread
@@ -265,33 +268,33 @@ def test_prefetcher_close_stops_an_endless_producer():
 
 def test_file_datasets_need_an_existing_non_empty_data_dir(tmp_path):
     with pytest.raises(ValueError, match="data.data_dir is not set"):
-        pipeline.load_scenes("interaction", "train")
+        registry.load_scenes("interaction", "train")
     missing = tmp_path / "missing"
     with pytest.raises(ValueError, match=f"data.data_dir '{missing}'.*does not exist"):
-        pipeline.load_scenes("interaction", "train", data_dir=str(missing))
+        registry.load_scenes("interaction", "train", data_dir=str(missing))
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(ValueError, match=f"data.data_dir '{empty}'.*is empty"):
-        pipeline.load_scenes("waymo", "val", data_dir=str(empty))
+        registry.load_scenes("waymo", "val", data_dir=str(empty))
     (empty / "file").write_text("x")
     with pytest.raises(ValueError, match="no loader for dataset 'nuscenes'"):
-        pipeline.load_scenes("nuscenes", "val", data_dir=str(empty))
+        registry.load_scenes("nuscenes", "val", data_dir=str(empty))
 
 
 def test_synthetic_source_checks_its_arguments():
     with pytest.raises(ValueError, match="unknown synthetic preset 'argo'"):
-        pipeline.load_scenes("synthetic", "train", num_scenes=2, preset="argo")
+        registry.load_scenes("synthetic", "train", num_scenes=2, preset="argo")
     with pytest.raises(ValueError, match="data.num_train_scenes must be >= 1"):
-        pipeline.load_scenes("synthetic", "train", num_scenes=0, preset="interaction")
+        registry.load_scenes("synthetic", "train", num_scenes=0, preset="interaction")
     with pytest.raises(ValueError, match="data.synthetic.max_lanes: not a SyntheticConfig field"):
-        pipeline.load_scenes(
+        registry.load_scenes(
             "synthetic",
             "train",
             num_scenes=2,
             preset="interaction",
             synthetic_overrides={"max_lanes": 3},
         )
-    source = pipeline.load_scenes(
+    source = registry.load_scenes(
         "synthetic",
         "val",
         num_scenes=2,
@@ -320,7 +323,7 @@ class PartlyBadSource(RandomSource):
 
 def test_a_bad_scene_is_skipped_and_counted_unless_strict(tmp_path):
     messages = []
-    split = pipeline.preprocess(
+    split = cache_build.preprocess(
         PartlyBadSource(4),
         GRAPH,
         str(tmp_path),
@@ -339,7 +342,7 @@ def test_a_bad_scene_is_skipped_and_counted_unless_strict(tmp_path):
     expected = [PartlyBadSource(4)[i].scene_id for i in (0, 2, 3)]
     assert list(split.scene_ids) == expected
     with pytest.raises(ValueError, match="scene 1 of the split: record 1 of 'part-0.tfrecord'"):
-        pipeline.preprocess(
+        cache_build.preprocess(
             PartlyBadSource(4),
             GRAPH,
             str(tmp_path / "strict"),
@@ -351,7 +354,7 @@ def test_a_bad_scene_is_skipped_and_counted_unless_strict(tmp_path):
 
 
 def _scene_arrays(seed: int) -> dict[str, np.ndarray]:
-    arrays = pipeline.graph_to_arrays(build_graph(random_scene(seed, num_agents=8), GRAPH))
+    arrays = records.graph_to_arrays(build_graph(random_scene(seed, num_agents=8), GRAPH))
     del arrays["scene_index"]
     return arrays
 
@@ -420,7 +423,7 @@ def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_
     split, _, _ = cached
     messages = []
     flaky = FlakySource(7, counter=str(tmp_path / "count"))
-    again = pipeline.preprocess(
+    again = cache_build.preprocess(
         flaky,
         GRAPH,
         str(tmp_path / "cache"),
@@ -436,7 +439,7 @@ def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_
     jax.tree.map(np.testing.assert_array_equal, dict(again.arrays), dict(split.arrays))
     shards = []
     for directory in (again.directory, split.directory):
-        with open(os.path.join(directory, pipeline.MANIFEST)) as f:
+        with open(os.path.join(directory, cache_store.MANIFEST)) as f:
             shards.append(json.load(f)["shards"])
     assert shards[0] == shards[1]  # the same bytes, wherever and however often built
 
@@ -444,7 +447,7 @@ def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_
 def test_a_shard_that_keeps_failing_is_named(tmp_path):
     broken = FlakySource(7, counter=str(tmp_path / "count"), failures=5)
     with pytest.raises(RuntimeError, match=r"shard 1 \(scenes 3-5\) failed 3 times; last error"):
-        pipeline.preprocess(
+        cache_build.preprocess(
             broken,
             GRAPH,
             str(tmp_path / "cache"),

@@ -1,5 +1,5 @@
 """Using a trained run: ``hdgt_jax.Predictor`` (restore, batching, one compilation, the same
-predictions as the evaluation path, clear errors), the ``hdgt_jax.predict`` CLI (CSV, Parquet,
+predictions as the evaluation path, clear errors), the ``hdgt-predict`` CLI (CSV, Parquet,
 plots) and the exported program of ``hdgt_jax.export`` (same outputs as the live model, runs
 without the model code).
 
@@ -27,21 +27,18 @@ import pyarrow.parquet as pq
 import pytest
 
 from configs import tiny
-from hdgt_jax import (
-    Predictor,
-    ScenePrediction,
-    evaluation,
-    host_memory,
-    predict,
-    run_config,
-    training,
-)
+from hdgt_jax import Predictor, ScenePrediction, evaluation, host_memory, run_config, training
 from hdgt_jax import export as export_lib
+from hdgt_jax.batch import collate
 from hdgt_jax.checkpoints import Checkpoints
-from hdgt_jax.data import pipeline, synthetic
+from hdgt_jax.commands import export as export_command
+from hdgt_jax.commands import predict
+from hdgt_jax.data import feeding
+from hdgt_jax.data.cache import records
+from hdgt_jax.data.datasets import synthetic as synthetic_dataset
 from hdgt_jax.data.graph import build_graph
+from hdgt_jax.data.simulators import synthetic
 from hdgt_jax.predictor import placeholder_scene, run_steps
-from hdgt_jax.types import collate
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO.parent / "shared" / "fixtures"
@@ -162,7 +159,7 @@ def test_predictions_equal_the_evaluation_path(predictor, run):
     config = predictor.config
     _, cached = run_config.load_split(config, str(workdir), "val", progress=False)
     rows = []
-    for batch in pipeline.eval_batches(cached, BATCH):
+    for batch in feeding.eval_batches(cached, BATCH):
         pred = jax.device_get(predictor.predict_fn(predictor.params, batch))
         rows.append(evaluation.scene_rows(batch, pred, cached.scene_ids))
     expected = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
@@ -246,7 +243,7 @@ def test_cli_writes_csv_rows_and_one_plot_per_scene(run, predictor, tmp_path):
     assert list(rows[0]) == columns
     # The same scenes through the API: the run's generator settings, split "test".
     data = predictor.config.data
-    source = pipeline.SyntheticSource("test", 3, 0, data.preset, data.synthetic.to_dict())
+    source = synthetic_dataset.SyntheticSource("test", 3, 0, data.preset, data.synthetic.to_dict())
     expected = predictor.predict([source[i] for i in range(3)])
     assert len(rows) == sum(p.num_targets for p in expected) * predictor.num_modes
     first = expected[0]
@@ -300,7 +297,7 @@ def test_cli_errors_are_one_line_and_name_the_way_out(run, tmp_path, capsys):
              "--out", str(tmp_path / "p.csv"))  # fmt: skip
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        export_lib.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "exported")])
+        export_command.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "exported")])
     assert re.search(r"error: .*config\.json does not exist", capsys.readouterr().err)
 
 
@@ -339,7 +336,7 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     assert sig["outputs"][0]["shape"] == [BATCH, 6, 3, 30, 2]
 
     batch = collate([predictor.build_graph(s) for s in _val_scenes(predictor.config, BATCH)])
-    np.savez(tmp_path / "inputs.npz", **pipeline.graph_to_arrays(batch))
+    np.savez(tmp_path / "inputs.npz", **records.graph_to_arrays(batch))
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     done = subprocess.run(
         [sys.executable, "-c", _RUN_EXPORTED, str(directory), str(tmp_path / "inputs.npz"),
@@ -364,4 +361,4 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     # that XLA does not know fails the compilation, by name.
     monkeypatch.setattr(host_memory, "compile_options", lambda: {"xla_cpu_no_such_option": 1})
     with pytest.raises(Exception, match="xla_cpu_no_such_option"):
-        export_lib.load(str(directory))(pipeline.graph_to_arrays(batch))
+        export_lib.load(str(directory))(records.graph_to_arrays(batch))

@@ -14,7 +14,7 @@ import pytest
 from configs import tiny
 from configs import waymo as waymo_config
 from hdgt_jax import run_config
-from hdgt_jax.data.prepare import prepare
+from hdgt_jax.commands.prepare import prepare
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO.parent / "shared" / "fixtures"
@@ -59,7 +59,7 @@ def test_the_beam_runner_writes_the_cache_the_local_runner_writes(tmp_path, subp
         [
             sys.executable,
             "-m",
-            "hdgt_jax.data.prepare",
+            "hdgt_jax.commands.prepare",
             *args,
             "--num-workers=0",
             "--beam-args=--runner=DirectRunner --direct_num_workers=1",

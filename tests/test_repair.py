@@ -8,7 +8,8 @@ import pytest
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.data.repair import repair_scene
-from hdgt_jax.types import Lane, Sign, SignType
+from hdgt_jax.enums import SignType
+from hdgt_jax.scene import Lane, Sign
 from tests.scene_factory import random_scene
 
 CFG = GraphConfig(num_history=10, num_future=30)

@@ -10,10 +10,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hdgt_jax.ops.segment import (
-    masked_segment_softmax,
-    masked_segment_sum,
-)
+from hdgt_jax.ops.segment import masked_segment_softmax, masked_segment_sum
 
 N, K, HEADS, D = 7, 5, 3, 4
 softmax = jax.jit(masked_segment_softmax)

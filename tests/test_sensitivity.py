@@ -33,22 +33,19 @@ import numpy as np
 import pytest
 
 from hdgt_jax import run_config
-from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.types import (
+from hdgt_jax.batch import EdgeSet, SceneGraph
+from hdgt_jax.enums import (
     AGENT_FEATURES,
     EDGE_TYPES,
-    INPUT_GROUPS,
-    NOT_INPUTS,
     AgentType,
     BoundaryType,
-    EdgeSet,
     EdgeType,
-    InputGroup,
     LaneType,
     LightState,
-    SceneGraph,
     SignType,
 )
+from hdgt_jax.model.hdgt import HDGT
+from hdgt_jax.model.inputs import INPUT_GROUPS, NOT_INPUTS, InputGroup
 from tests import graph_factory as gf
 
 SIZES = gf.Sizes(

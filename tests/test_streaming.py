@@ -45,8 +45,8 @@ class Peak:
         self.added = max(self.peak, rss_mb()) - self.base
 
 from configs import tiny
-from hdgt_jax import experiment, run_config
-from hdgt_jax.data import input_pipeline, pipeline
+from hdgt_jax import run_config, train_loop
+from hdgt_jax.data import feeding, train_input
 
 workdir, num_scenes = sys.argv[1], int(sys.argv[2])
 config = tiny.get_config()
@@ -54,19 +54,19 @@ config.data.num_train_scenes = num_scenes
 config.data.num_workers = 2
 config.data.shard_size = 128
 # The tiny run's schedule (3 warm-up steps of 8), so its compiled step is reused.
-config.optim.warmup_epochs = 3 / pipeline.steps_per_epoch(num_scenes, config.train.batch_size)
+config.optim.warmup_epochs = 3 / feeding.steps_per_epoch(num_scenes, config.train.batch_size)
 out = {"start": time.time()}
 run_config.load_split(config, workdir, "val", progress=False)  # loads the libraries
 with Peak() as phase:
     _, split = run_config.load_split(config, workdir, "train", progress=False)
 out["preprocess_added_mb"] = phase.added
 out["preprocessed_s"] = time.time() - out["start"]
-state = experiment.train_and_evaluate(config, workdir)
+state = train_loop.train_and_evaluate(config, workdir)
 out["trained_steps"] = int(state.step)
 out["trained_s"] = time.time() - out["start"]
-with Peak() as phase, input_pipeline.train_iterator(split, 4, seed=0) as batches:
+with Peak() as phase, train_input.train_iterator(split, 4, seed=0) as batches:
     seen = set()
-    for _ in range(pipeline.steps_per_epoch(num_scenes, 4)):
+    for _ in range(feeding.steps_per_epoch(num_scenes, 4)):
         seen.update(int(i) for i in next(batches)[1].scene_index if i >= 0)
 out["epoch_added_mb"] = phase.added
 out["epoch_scenes"] = len(seen)

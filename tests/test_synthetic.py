@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hdgt_jax.data.synthetic import (
+from hdgt_jax.data.simulators.synthetic import (
     INTERACTION_LIKE,
     SPLITS,
     WAYMO_LIKE,
@@ -18,7 +18,8 @@ from hdgt_jax.data.synthetic import (
     make_scene,
     split_seed,
 )
-from hdgt_jax.types import AgentType, LightState, Scene, SignType
+from hdgt_jax.enums import AgentType, LightState, SignType
+from hdgt_jax.scene import Scene
 
 
 @pytest.fixture(scope="module")

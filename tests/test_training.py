@@ -14,11 +14,12 @@ import optax
 import pytest
 
 from hdgt_jax import metrics, training
-from hdgt_jax.data import synthetic
+from hdgt_jax.batch import collate
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.data.simulators import synthetic
+from hdgt_jax.enums import EdgeType
 from hdgt_jax.model.hdgt import HDGT
-from hdgt_jax.types import EdgeType, collate
 from tests import graph_factory as gf
 
 GRAPH_CONFIG = GraphConfig(

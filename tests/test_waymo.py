@@ -18,11 +18,11 @@ import time
 import numpy as np
 import pytest
 
-from hdgt_jax.data import tfrecord, waymo
-from hdgt_jax.data import waymo_proto as wp
+from hdgt_jax.data.datasets import tfrecord, waymo
+from hdgt_jax.data.datasets import waymo_proto as wp
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.types import AgentType, SignType
+from hdgt_jax.enums import AgentType, SignType
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "waymo"
 AV2 = "av2_0a1e6f0a.tfrecord"

@@ -15,10 +15,10 @@ import pathlib
 import numpy as np
 import pytest
 
-from hdgt_jax.data import tfrecord, waymo
-from hdgt_jax.data import waymo_proto as wp
+from hdgt_jax.data.datasets import tfrecord, waymo
+from hdgt_jax.data.datasets import waymo_proto as wp
 from hdgt_jax.data.polylines import arc_length
-from hdgt_jax.types import BoundaryType
+from hdgt_jax.enums import BoundaryType
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "waymo"
 REAL_A = "womd_real_scenario_a.tfrecord"

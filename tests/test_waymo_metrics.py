@@ -11,7 +11,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from hdgt_jax.benchmark_metrics import waymo
+from hdgt_jax.leaderboard import waymo
 
 SHARED = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
 FIXTURES = SHARED / "metrics"
@@ -282,7 +282,7 @@ def test_evaluation_reads_every_object_of_the_right_scene(tmp_path):
     """Overlaps are tested against every object of the scenario, read again from the
     TFRecords (the graph keeps only what fits its padding), skipping failed scenes."""
     from hdgt_jax import evaluation
-    from hdgt_jax.data import waymo as waymo_data
+    from hdgt_jax.data.datasets import waymo as waymo_data
 
     for name in ("womd_real_scenario_a", "womd_real_scenario_b", "av2_0a1e6f0a"):
         (tmp_path / "validation").mkdir(exist_ok=True)

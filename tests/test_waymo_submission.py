@@ -1,4 +1,4 @@
-"""The Waymo Open Motion challenge submission (``hdgt_jax/data/waymo_submission.py``): the
+"""The Waymo Open Motion challenge submission (``hdgt_jax/data/datasets/waymo_submission.py``): the
 wire format (checked by a hand walk of the bytes, so a wrong field number shows), the writer
 on the fixture scenarios (one prediction per ``tracks_to_predict`` entry, at most 6
 trajectories of 16 points at 2 Hz, the header, shards, the report of what is missing) and
@@ -25,13 +25,13 @@ import pytest
 
 from configs import waymo as waymo_config
 from hdgt_jax import Predictor, evaluation, run_config, training
+from hdgt_jax.batch import collate
 from hdgt_jax.checkpoints import Checkpoints
-from hdgt_jax.data import tfrecord, waymo
-from hdgt_jax.data import waymo_proto as wp
-from hdgt_jax.data import waymo_submission as ws
+from hdgt_jax.data.datasets import tfrecord, waymo
+from hdgt_jax.data.datasets import waymo_proto as wp
+from hdgt_jax.data.datasets import waymo_submission as ws
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.predictor import placeholder_scene, run_steps
-from hdgt_jax.types import collate
 from tests.test_waymo import _fields
 
 REPO = Path(__file__).resolve().parents[1]

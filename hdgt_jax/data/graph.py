@@ -35,10 +35,12 @@ import dataclasses
 
 import numpy as np
 
+from hdgt_jax.batch import EdgeSet, SceneGraph
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph_config import GraphConfig
+from hdgt_jax.enums import AGENT_FEATURES, EDGE_TYPES, EdgeType
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import AGENT_FEATURES, EDGE_TYPES, EdgeSet, EdgeType, Scene, SceneGraph
+from hdgt_jax.scene import Scene
 
 # Distances are rounded to this many metres before ordering, so that a rigidly transformed
 # copy of a scene (float round-off) orders equidistant candidates the same way.

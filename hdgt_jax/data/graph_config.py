@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
-from hdgt_jax.types import EDGE_TYPES, AgentType
+from hdgt_jax.enums import EDGE_TYPES, AgentType
 
 # In-edge slots per destination and edge type. Lane->lane relations need only a few; agent
 # destinations need more (the authors cap at 32).

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hdgt_jax.types import Lane, Scene, num_distinct_points
+from hdgt_jax.scene import Lane, Scene, num_distinct_points
 
 _RELATIONS = ("left", "right", "prev", "next")
 

@@ -1,4 +1,4 @@
-"""The reports of an ablation sweep (``hdgt_jax.experiments.ablations``): from the runs'
+"""The reports of an ablation sweep (``hdgt_jax.commands.ablations``): from the runs'
 records, the mean and spread per variant (``summarise``), ``results.json``, the tables of
 ``results.md`` (``format_markdown``) and the val curves of ``val_curves.png``."""
 

@@ -18,7 +18,8 @@ from typing import Any
 import chex
 import jax.numpy as jnp
 
-from hdgt_jax.types import Batch, EdgeSet, EdgeType, SceneGraph
+from hdgt_jax.batch import Batch, EdgeSet, SceneGraph
+from hdgt_jax.enums import EdgeType
 
 # Batch fields that are not node arrays: they keep their batch axis (the model reads none).
 _PER_SCENE = ("edges", "num_truncated", "scene_index", "scene_origin")

@@ -25,8 +25,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
+from hdgt_jax.enums import BoundaryType, LaneType, LightState, SignType
 from hdgt_jax.model.layers import MLP, Dense, LayerNorm, bf16_matmul
-from hdgt_jax.types import BoundaryType, LaneType, LightState, SignType
 
 NUM_LANE_TYPES = len(LaneType)
 NUM_BOUNDARY_TYPES = len(BoundaryType)

@@ -51,6 +51,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from hdgt_jax.batch import SceneGraph
+from hdgt_jax.enums import AGENT_FEATURES, AgentType, EdgeType
 from hdgt_jax.model.encoders import AgentEncoder, LaneEncoder, SignEncoder, ViewShift
 from hdgt_jax.model.hdgt_layer import (
     AGGREGATORS,
@@ -70,7 +72,6 @@ from hdgt_jax.model.hdgt_layer import (
 from hdgt_jax.model.heads import TypedHeads
 from hdgt_jax.model.layers import MATMUL_DTYPES, LayerNorm
 from hdgt_jax.ops import geometry
-from hdgt_jax.types import AGENT_FEATURES, AgentType, EdgeType, SceneGraph
 
 FRAMES = ("relative", "fixed")
 EDGE_FEATURES = ("viewshift", "relative")

@@ -61,12 +61,9 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from hdgt_jax.enums import EDGE_TYPES, NODE_TYPES, EdgeType
 from hdgt_jax.model.layers import MLP, Dense, LayerNorm, SplitDense
-from hdgt_jax.ops.segment import (
-    masked_segment_softmax,
-    masked_segment_sum,
-)
-from hdgt_jax.types import EDGE_TYPES, NODE_TYPES, EdgeType
+from hdgt_jax.ops.segment import masked_segment_softmax, masked_segment_sum
 
 AGGREGATORS = ("attention", "gcn")
 EDGE_SOURCES = ("previous", "updated")
