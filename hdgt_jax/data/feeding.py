@@ -16,6 +16,7 @@ from hdgt_jax.batch import Batch
 from hdgt_jax.data.cache.store import (
     CachedSplit,
 )
+from hdgt_jax.sharding import check_divisible
 
 # ----------------------------------------------------------------------------------------
 # Batch order (training: ``train_input``)

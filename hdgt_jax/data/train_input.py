@@ -25,10 +25,10 @@ from typing import Any
 import grain
 import numpy as np
 
+from hdgt_jax import sharding
 from hdgt_jax.batch import Batch
 from hdgt_jax.data import feeding
 from hdgt_jax.data.cache import store as cache_store
-from hdgt_jax import sharding
 
 
 @dataclasses.dataclass(frozen=True)
