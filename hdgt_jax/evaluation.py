@@ -35,7 +35,9 @@ from hdgt_jax.batch import Batch, Prediction
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding
 from hdgt_jax.data.cache import store as cache_store
+from hdgt_jax.data.datasets import registry
 from hdgt_jax.inference import make_predict_fn
+from hdgt_jax.leaderboard.argoverse2 import focal_mask
 from hdgt_jax.model.baselines import ConstantVelocity
 from hdgt_jax.ops import geometry
 
@@ -50,15 +52,6 @@ GENERIC_SELECTION: Mapping[str, str] = {
     "MR": "minFDE > train.miss_threshold_m",
     "brier_minFDE": "FDE of the min-FDE mode + (1 - its probability)^2",
 }
-
-
-def focal_mask(
-    scene: np.ndarray, agent_id: np.ndarray, scene_meta: Sequence[Mapping]
-) -> np.ndarray:
-    """bool [N]: agent ``agent_id[i]`` is the ``focal_track_id`` of scene ``scene[i]``'s meta
-    (Argoverse 2, the track its single-agent benchmark scores); False without one."""
-    pairs = zip(np.asarray(scene).tolist(), np.asarray(agent_id).tolist(), strict=True)
-    return np.array([scene_meta[s].get("focal_track_id") == a for s, a in pairs], bool)
 
 
 def target_rows(
@@ -203,9 +196,7 @@ def _read_scene_objects(task: tuple[int, int, str, str]) -> dict[str, np.ndarray
 
 def benchmark_module(dataset: str) -> Any | None:
     """The ``leaderboard`` module of a dataset, or None (synthetic: generic only)."""
-    from hdgt_jax import leaderboard
-
-    return leaderboard.METRIC_SETS.get(dataset)
+    return registry.leaderboard_module(dataset)
 
 
 def benchmark_kwargs(module: Any, num_modes: int) -> dict[str, Any]:
@@ -260,69 +251,20 @@ def write_submission(
     Returns:
       The paths written.
     """
-    if dataset == "waymo":
-        from hdgt_jax.data.datasets import waymo_submission
-
-        paths, _ = waymo_submission.write(
-            out,
-            rows,
-            scene_meta,
-            header or {},
-            num_parameters=num_parameters,
-            failed=failed,
-            source=source,
+    module = registry.leaderboard_module(dataset)
+    if module is None or not hasattr(module, "write_submission"):
+        raise ValueError(
+            f"--submission: no submission format for dataset {dataset!r} "
+            "(INTERACTION, Argoverse 2 and Waymo have one)"
         )
-        return paths
-    if dataset == "interaction":
-        from hdgt_jax.data.datasets import interaction
-        from hdgt_jax.leaderboard import interaction as interaction_metrics
-
-        metas = [scene_meta[i] for i in rows["scene"]]
-        future = slice(interaction.NUM_HISTORY, None)
-        traj = np.asarray(rows["traj"], np.float64)[:, : interaction.MAX_MODES]
-        sub = {
-            "scenario": np.asarray([m["scenario"] for m in metas], str),
-            "case_id": np.asarray([m["case_id"] for m in metas], np.int64),
-            "track_id": np.asarray(rows["agent_id"], np.int64),
-            "frame_ids": np.asarray([m["frame_ids"][future] for m in metas], np.int64),
-            "timestamps_ms": np.asarray([m["timestamps_ms"][future] for m in metas], np.int64),
-            "interesting_agent": np.asarray(rows["is_ego"], bool),
-            "trajectories": traj,
-            "yaws": interaction_metrics.motion_heading(
-                traj, np.asarray(rows["cur_xy"]), np.asarray(rows["cur_heading"])
-            ),
-        }
-        return [
-            *interaction.write_submission(
-                os.path.join(out, "single_agent"), sub, multi_agent=False
-            ),
-            *interaction.write_submission(os.path.join(out, "multi_agent"), sub, multi_agent=True),
-        ]
-    if dataset == "argoverse2":
-        from hdgt_jax.data.datasets import argoverse2
-
-        focal = focal_mask(rows["scene"], rows["agent_id"], scene_meta)
-        rows = {k: np.asarray(v)[focal] for k, v in rows.items()}
-        metas = [scene_meta[i] for i in rows["scene"]]
-        argoverse2.write_submission(
-            out,
-            argoverse2.SubmissionRows(
-                scenario_ids=np.asarray([m["scenario_id"] for m in metas], str),
-                track_names=np.asarray(
-                    [
-                        argoverse2.track_name(m, int(a))
-                        for m, a in zip(metas, rows["agent_id"], strict=True)
-                    ],
-                    str,
-                ),
-                trajectories=rows["traj"],
-                probabilities=rows["prob"],
-            ),
-        )
-        return [out]
-    raise ValueError(
-        f"--submission: no submission format for dataset {dataset!r} "
-        "(INTERACTION, Argoverse 2 and Waymo have one)"
+    return module.write_submission(
+        out,
+        rows,
+        scene_meta,
+        header=header,
+        num_parameters=num_parameters,
+        failed=failed,
+        source=source,
     )
 
 

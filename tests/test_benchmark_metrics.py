@@ -10,7 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from hdgt_jax.leaderboard import METRIC_SETS, argoverse2, interaction, waymo
+from hdgt_jax.data.datasets import registry
+from hdgt_jax.leaderboard import argoverse2, interaction, waymo
 from hdgt_jax.leaderboard._common import check_rows
 
 # ----------------------------------------------------------------------------- inputs
@@ -723,6 +724,9 @@ def test_argoverse2_rejects_too_few_modes():
 
 
 # ------------------------------------------------------------------------ every module
+
+# Every dataset's benchmark module, as the registry gives it.
+METRIC_SETS = {name: registry.leaderboard_module(name) for name in registry.DATASET_MODULES}
 
 
 @pytest.mark.parametrize("name", sorted(METRIC_SETS))

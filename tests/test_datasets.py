@@ -5,6 +5,7 @@ trains, evaluates with its own benchmark metrics and writes its submission."""
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 import os
 from pathlib import Path
@@ -16,7 +17,7 @@ import pytest
 from hdgt_jax import evaluation, run_config, train_loop
 from hdgt_jax.commands.inspect_data import coverage
 from hdgt_jax.data.cache import records
-from hdgt_jax.data.datasets import argoverse2, interaction, waymo
+from hdgt_jax.data.datasets import argoverse2, interaction, registry, waymo
 from hdgt_jax.data.graph import build_graph
 from tests.scene_factory import transform_scene
 
@@ -280,3 +281,36 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
             assert header[:4] == ["case_id", "track_id", "frame_id", "timestamp_ms"]
             frames = sorted({int(r.split(",")[2]) for r in rows[1:]})
             assert frames == list(range(11, 41))
+
+
+@pytest.mark.parametrize("name", sorted(registry.DATASET_MODULES))
+def test_every_dataset_module_meets_the_contract(name):
+    """``base.DatasetModule``: the constants, the two readers with the stated parameters, a
+    leaderboard module with the metric and submission interface, path options that are
+    keywords of ``scenes_from_path``."""
+    module = registry.dataset_module(name)
+    for attr, kind in (("DT", float), ("NUM_HISTORY", int), ("NUM_FUTURE", int)):
+        assert isinstance(getattr(module, attr), kind), attr
+    assert module.DT > 0 and module.NUM_HISTORY >= 1 and module.NUM_FUTURE >= 1
+    split_params = inspect.signature(module.open_split).parameters
+    assert list(split_params)[:3] == ["data_dir", "split", "num_scenes"]
+    assert split_params["cache_dir"].kind is inspect.Parameter.KEYWORD_ONLY
+    path_params = inspect.signature(module.scenes_from_path).parameters
+    for option, (keyword, help_text) in module.PATH_OPTIONS.items():
+        assert keyword in path_params and help_text, option
+    board = registry.leaderboard_module(name)
+    assert board is not None and board.__name__ == f"hdgt_jax.leaderboard.{module.LEADERBOARD}"
+    for fn in ("accumulate", "merge", "zeros", "finalize", "write_submission"):
+        assert callable(getattr(board, fn)), fn
+    assert board.HEADLINE and board.SELECTION
+
+
+def test_path_options_belong_to_their_dataset():
+    assert registry.path_options() == {
+        "map": ("interaction: the .osm map of a track CSV", "interaction")
+    }
+    assert registry.path_kwargs("interaction", {"map": "m.osm"}) == {"map_path": "m.osm"}
+    assert registry.path_kwargs("waymo", {"map": None}) == {}
+    with pytest.raises(ValueError, match="--map is for --dataset interaction only"):
+        registry.path_kwargs("waymo", {"map": "m.osm"})
+    assert registry.leaderboard_module("synthetic") is None

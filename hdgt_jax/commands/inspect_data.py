@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("paths", nargs="*", metavar="PATH", help="data files (not for synthetic)")
     p.add_argument("--dataset", default="synthetic", choices=DATASETS)
-    p.add_argument("--map", default=None, help="interaction: the .osm map of a track CSV")
+    registry.add_path_options(p)  # e.g. --map: what a dataset's paths need beside themselves
     p.add_argument(
         "--num-scenes", type=int, default=None, help="at most this many (synthetic: 5, files: all)"
     )
@@ -111,9 +111,10 @@ def _file_scenes(args) -> tuple[Iterator[Scene], int, int]:
     if not args.paths:
         raise SystemExit(f"--dataset {args.dataset}: give at least one PATH")
     module = registry.dataset_module(args.dataset)
-    kwargs = {"map_path": args.map} if args.map else {}
-    if args.map and args.dataset != "interaction":
-        raise SystemExit("--map is for --dataset interaction only")
+    try:
+        kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     scenes = itertools.chain.from_iterable(
         module.scenes_from_path(path, **kwargs) for path in args.paths
     )

@@ -51,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, metavar="DIR", help="one PNG per scene here")
     p.add_argument("--checkpoint", default="latest", help="'latest', 'best' or a step number")
     p.add_argument("--batch-size", type=int, default=None, help="default: the run's eval batch")
-    p.add_argument("--map", default=None, help="interaction: the .osm map of a track CSV")
+    registry.add_path_options(p)  # e.g. --map: what a dataset's paths need beside themselves
     p.add_argument(
         "--num-scenes", type=int, default=None, help="at most this many (synthetic: required)"
     )
@@ -124,9 +124,8 @@ def _check_paths(args: argparse.Namespace) -> None:
         return
     if not args.paths:
         raise ValueError(f"--dataset {args.dataset}: give at least one PATH")
-    if args.map and args.dataset != "interaction":
-        raise ValueError("--map is for --dataset interaction only")
-    for path in [*args.paths, *([args.map] if args.map else [])]:
+    options = registry.path_kwargs(args.dataset, registry.given_path_options(args))
+    for path in [*args.paths, *options.values()]:
         if not os.path.exists(path):
             raise ValueError(
                 f"{path}: no such file or directory (PATH is a data file or directory of "
@@ -153,7 +152,7 @@ def _scenes(args: argparse.Namespace, predictor) -> tuple[Iterable[Scene], int |
         )
         return (source[i] for i in range(len(source))), len(source)
     module = registry.dataset_module(args.dataset)
-    kwargs = {"map_path": args.map} if args.map else {}
+    kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
     scenes = itertools.chain.from_iterable(
         module.scenes_from_path(path, **kwargs) for path in args.paths
     )

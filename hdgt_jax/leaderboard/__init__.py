@@ -1,4 +1,5 @@
-"""Benchmark metrics: INTERACTION, Waymo and Argoverse 2, one module per benchmark.
+"""Benchmark metrics and submission files: INTERACTION, Waymo and Argoverse 2, one module per
+benchmark (a dataset module names its own: ``LEADERBOARD``; ``registry.leaderboard_module``).
 
 Every module is pure numpy (it runs on host copies of the predictions gathered per eval
 batch) and exposes the same accumulator interface as ``hdgt_jax.metrics``:
@@ -31,17 +32,7 @@ probability (most likely first); N targets, K modes, F future steps at 0.1 s:
 * "is_focal": bool [N] (Argoverse 2's focal track: the single-agent benchmark scores it
   alone)
 
-Each module checks the fields it uses (its ``REQUIRED``) and their shapes.
+Each module checks the fields it uses (its ``REQUIRED``) and their shapes, and offers
+``write_submission(out, rows, scene_meta, ...)``: the benchmark's submission file(s) from the
+target rows of a whole split (``evaluation.write_submission``).
 """
-
-from __future__ import annotations
-
-from types import ModuleType
-
-from hdgt_jax.leaderboard import argoverse2, interaction, waymo
-
-METRIC_SETS: dict[str, ModuleType] = {
-    "interaction": interaction,
-    "waymo": waymo,
-    "argoverse2": argoverse2,
-}

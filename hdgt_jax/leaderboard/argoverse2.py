@@ -26,6 +26,7 @@ over no target is None; ``num_targets`` is the count every value of its group is
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -139,3 +140,50 @@ def finalize(acc: Mapping) -> dict[str, float | int | None]:
         out[prefix + "num_targets"] = max((v["count"] for v in leaves.values()), default=0)
         out[prefix + "num_skipped"] = acc[group]["num_skipped"]
     return out
+
+
+def focal_mask(
+    scene: np.ndarray, agent_id: np.ndarray, scene_meta: Sequence[Mapping]
+) -> np.ndarray:
+    """bool [N]: agent ``agent_id[i]`` is the ``focal_track_id`` of scene ``scene[i]``'s meta
+    (Argoverse 2, the track its single-agent benchmark scores); False without one."""
+    pairs = zip(np.asarray(scene).tolist(), np.asarray(agent_id).tolist(), strict=True)
+    return np.array([scene_meta[s].get("focal_track_id") == a for s, a in pairs], bool)
+
+
+def write_submission(
+    out: str,
+    rows: Mapping[str, np.ndarray],
+    scene_meta: Sequence[Mapping],
+    *,
+    header: Mapping[str, Any] | None = None,
+    num_parameters: int | None = None,
+    failed: Sequence[Mapping] = (),
+    source: Any = None,
+) -> list[str]:
+    """The submission ``.parquet`` file from the target rows of a whole split
+    (``evaluation.write_submission``): one track per scenario, its focal track (the
+    single-agent benchmark scores it alone; av2 reads one probability vector per scenario).
+    ``header``, ``num_parameters``, ``failed`` and ``source`` are unused."""
+    del header, num_parameters, failed, source
+    from hdgt_jax.data.datasets import argoverse2
+
+    focal = focal_mask(rows["scene"], rows["agent_id"], scene_meta)
+    rows = {k: np.asarray(v)[focal] for k, v in rows.items()}
+    metas = [scene_meta[i] for i in rows["scene"]]
+    argoverse2.write_submission(
+        out,
+        argoverse2.SubmissionRows(
+            scenario_ids=np.asarray([m["scenario_id"] for m in metas], str),
+            track_names=np.asarray(
+                [
+                    argoverse2.track_name(m, int(a))
+                    for m, a in zip(metas, rows["agent_id"], strict=True)
+                ],
+                str,
+            ),
+            trajectories=rows["traj"],
+            probabilities=rows["prob"],
+        ),
+    )
+    return [out]

@@ -42,7 +42,9 @@ the per-target values, ``num_scenes`` the joint ones, ``num_ego_scenes`` EgoColl
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -319,3 +321,39 @@ def finalize(acc: Mapping) -> dict[str, float | int | None]:
     out["num_scenes"] = acc["scene"]["minJointADE"]["count"]
     out["num_ego_scenes"] = acc["scene"]["EgoCollisionRate"]["count"]
     return out
+
+
+def write_submission(
+    out: str,
+    rows: Mapping[str, np.ndarray],
+    scene_meta: Sequence[Mapping],
+    *,
+    header: Mapping[str, Any] | None = None,
+    num_parameters: int | None = None,
+    failed: Sequence[Mapping] = (),
+    source: Any = None,
+) -> list[str]:
+    """``out/single_agent/<Scenario>_sub.csv`` and ``out/multi_agent/<Scenario>_sub.csv`` from
+    the target rows of a whole split (``evaluation.write_submission``); the yaws are the
+    collision metrics' own (``motion_heading``). ``header``, ``num_parameters``, ``failed``
+    and ``source`` are unused (the format has no place for them)."""
+    del header, num_parameters, failed, source
+    from hdgt_jax.data.datasets import interaction
+
+    metas = [scene_meta[i] for i in rows["scene"]]
+    future = slice(interaction.NUM_HISTORY, None)
+    traj = np.asarray(rows["traj"], np.float64)[:, : interaction.MAX_MODES]
+    sub = {
+        "scenario": np.asarray([m["scenario"] for m in metas], str),
+        "case_id": np.asarray([m["case_id"] for m in metas], np.int64),
+        "track_id": np.asarray(rows["agent_id"], np.int64),
+        "frame_ids": np.asarray([m["frame_ids"][future] for m in metas], np.int64),
+        "timestamps_ms": np.asarray([m["timestamps_ms"][future] for m in metas], np.int64),
+        "interesting_agent": np.asarray(rows["is_ego"], bool),
+        "trajectories": traj,
+        "yaws": motion_heading(traj, np.asarray(rows["cur_xy"]), np.asarray(rows["cur_heading"])),
+    }
+    return [
+        *interaction.write_submission(os.path.join(out, "single_agent"), sub, multi_agent=False),
+        *interaction.write_submission(os.path.join(out, "multi_agent"), sub, multi_agent=True),
+    ]

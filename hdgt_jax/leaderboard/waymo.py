@@ -640,3 +640,31 @@ def scene_objects(scene: Scene, scene_index: int) -> dict[str, np.ndarray]:
         "width": np.asarray(agents.width[:, future], np.float64),
         "valid": np.asarray(agents.valid[:, future], bool),
     }
+
+
+def write_submission(
+    out: str,
+    rows: Mapping[str, np.ndarray],
+    scene_meta: Sequence[Mapping],
+    *,
+    header: Mapping[str, Any] | None = None,
+    num_parameters: int | None = None,
+    failed: Sequence[Mapping] = (),
+    source: Any = None,
+) -> list[str]:
+    """The challenge's ``.tar.gz`` of ``MotionChallengeSubmission`` shards from the target rows
+    of a whole split (``evaluation.write_submission``), with ``header``
+    (``waymo_submission.HEADER_FLAGS`` fields) and ``num_parameters``; the tracks and scenes
+    it lacks (``failed``, named through ``source``) go to a report next to it."""
+    from hdgt_jax.data.datasets import waymo_submission
+
+    paths, _ = waymo_submission.write(
+        out,
+        rows,
+        scene_meta,
+        header or {},
+        num_parameters=num_parameters,
+        failed=failed,
+        source=source,
+    )
+    return paths

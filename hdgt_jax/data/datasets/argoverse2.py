@@ -105,6 +105,8 @@ from hdgt_jax.scene import Agents, Lane, Scene, Sign
 DT = 0.1
 NUM_HISTORY = 50
 NUM_FUTURE = 60
+LEADERBOARD = "argoverse2"  # hdgt_jax.leaderboard.argoverse2
+PATH_OPTIONS: dict[str, tuple[str, str]] = {}
 NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 CURRENT_STEP = NUM_HISTORY - 1
 SPLITS = ("train", "val", "test")

@@ -84,6 +84,9 @@ from hdgt_jax.scene import Agents, Scene
 DT = 0.1
 NUM_HISTORY = 10
 NUM_FUTURE = 30
+LEADERBOARD = "interaction"  # hdgt_jax.leaderboard.interaction
+# A track CSV names no map: ``--map FILE.osm`` (else the challenge layout's maps/ folder).
+PATH_OPTIONS = {"map": ("map_path", "interaction: the .osm map of a track CSV")}
 NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 FRAME_MS = 100
 

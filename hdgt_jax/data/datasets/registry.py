@@ -14,9 +14,9 @@ from typing import Any
 from hdgt_jax.data.datasets.base import SceneSource
 from hdgt_jax.data.datasets.synthetic import SyntheticSource
 
-# Loader modules of the file-based datasets. Each has ``open_split(data_dir, split, num_scenes,
-# *, cache_dir)`` -> SceneSource and ``scenes_from_path(path, ...)``; imported on first use, so
-# that a synthetic run never loads lanelet2, pyarrow or protobuf.
+# Loader modules of the file-based datasets, each a ``base.DatasetModule``; imported on first
+# use, so that a synthetic run never loads lanelet2, pyarrow or protobuf. A new dataset is its
+# module, one line here, its config and its tests.
 DATASET_MODULES: dict[str, str] = {
     "interaction": "hdgt_jax.data.datasets.interaction",
     "waymo": "hdgt_jax.data.datasets.waymo",
@@ -30,6 +30,51 @@ def dataset_module(dataset: str) -> Any:
         known = ["synthetic", *sorted(DATASET_MODULES)]
         raise ValueError(f"data.dataset: no loader for dataset {dataset!r}; known: {known}")
     return importlib.import_module(DATASET_MODULES[dataset])
+
+
+def leaderboard_module(dataset: str) -> Any | None:
+    """The dataset's ``hdgt_jax.leaderboard`` module (its benchmark metrics and submission
+    writer), or None (synthetic, or a dataset without a benchmark)."""
+    if dataset == "synthetic":
+        return None
+    name = dataset_module(dataset).LEADERBOARD
+    return None if name is None else importlib.import_module(f"hdgt_jax.leaderboard.{name}")
+
+
+def path_options() -> dict[str, tuple[str, str]]:
+    """{option: (help, dataset)} of every dataset's ``PATH_OPTIONS``, for the commands that
+    read paths; each option belongs to one dataset."""
+    out = {}
+    for name in DATASET_MODULES:
+        for option, (_, help_text) in dataset_module(name).PATH_OPTIONS.items():
+            out[option] = (help_text, name)
+    return out
+
+
+def add_path_options(parser: Any) -> None:
+    """Adds every dataset's ``PATH_OPTIONS`` to an ``argparse`` parser (default None)."""
+    for option, (help_text, _) in path_options().items():
+        parser.add_argument(f"--{option}", default=None, help=help_text)
+
+
+def given_path_options(args: Any) -> dict[str, Any]:
+    """{option: value} of the path options in parsed ``args`` (``add_path_options``)."""
+    return {o: getattr(args, o.replace("-", "_")) for o in path_options()}
+
+
+def path_kwargs(dataset: str, given: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``scenes_from_path`` keywords of the options ``given`` ({option: value or None});
+    ValueError for an option of another dataset."""
+    own = dataset_module(dataset).PATH_OPTIONS
+    out = {}
+    for option, value in given.items():
+        if value is None:
+            continue
+        if option not in own:
+            owner = path_options()[option][1]
+            raise ValueError(f"--{option} is for --dataset {owner} only")
+        out[own[option][0]] = value
+    return out
 
 
 def load_scenes(

@@ -100,6 +100,8 @@ from hdgt_jax.scene import Agents, Lane, Scene, Sign
 DT = 0.1
 NUM_HISTORY = 11
 NUM_FUTURE = 80
+LEADERBOARD = "waymo"  # hdgt_jax.leaderboard.waymo: the metrics op and the challenge file
+PATH_OPTIONS: dict[str, tuple[str, str]] = {}
 CURRENT_STEP = NUM_HISTORY - 1
 NUM_STEPS = NUM_HISTORY + NUM_FUTURE
 STOP_SIGN_SIZE_M = 1.0  # side of the square polygon that stands for a stop sign
