@@ -354,6 +354,79 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
 
 
 @dataclasses.dataclass(frozen=True)
+class LoopSettings:
+    """What the training loop reads of a config, as typed values (``loop_settings``): the
+    loop itself never reads the ConfigDict.
+
+    Attributes (``configs/default.py`` documents each field):
+      seed: ``config.seed``.
+      batch_size, eval_batch_size: global batch sizes.
+      log_every, eval_every, checkpoint_every: steps between log rows, evaluations and
+        periodic checkpoints; checkpoint_every_minutes: also checkpoint this often (0: off).
+      keep_checkpoints: periodic checkpoints kept.
+      time_limit_minutes: the run's wall-clock budget (0: none).
+      num_eval_plot_scenes: val scenes plotted at each evaluation.
+      loader_workers, loader_threads, prefetch: the input pipeline's processes, threads and
+        batches read ahead.
+      agent_drop_rate, cls_weight, miss_threshold_m: the train step's settings.
+      debug_nan_at_step: > 0: NaN inputs for that update (tests the NaN stop).
+      learning_rate, weight_decay, clip_norm: the optimizer's.
+      auto_matmul_dtype: ``model.matmul_dtype`` is "auto" (the loop reports what it chose).
+    """
+
+    seed: int
+    batch_size: int
+    eval_batch_size: int
+    log_every: int
+    eval_every: int
+    checkpoint_every: int
+    checkpoint_every_minutes: float
+    keep_checkpoints: int
+    time_limit_minutes: float
+    num_eval_plot_scenes: int
+    loader_workers: int
+    loader_threads: int
+    prefetch: int
+    agent_drop_rate: float
+    cls_weight: float
+    miss_threshold_m: float
+    debug_nan_at_step: int
+    learning_rate: float
+    weight_decay: float
+    clip_norm: float
+    auto_matmul_dtype: bool
+
+
+def loop_settings(config: ml_collections.ConfigDict) -> LoopSettings:
+    """The training loop's settings of ``config`` (fields a config file may lack take their
+    ``configs/default.py`` value)."""
+    train, optim = config.train, config.optim
+    return LoopSettings(
+        seed=int(config.seed),
+        batch_size=int(train.batch_size),
+        eval_batch_size=int(train.eval_batch_size),
+        log_every=int(train.log_every),
+        eval_every=int(train.eval_every),
+        checkpoint_every=int(train.checkpoint_every),
+        checkpoint_every_minutes=float(train.get("checkpoint_every_minutes", 0.0)),
+        keep_checkpoints=int(train.keep_checkpoints),
+        time_limit_minutes=float(train.get("time_limit_minutes", 0.0)),
+        num_eval_plot_scenes=int(train.num_eval_plot_scenes),
+        loader_workers=int(train.get("loader_workers", 0)),
+        loader_threads=int(train.get("loader_threads", 2)),
+        prefetch=int(train.prefetch),
+        agent_drop_rate=float(train.agent_drop_rate),
+        cls_weight=float(train.cls_weight),
+        miss_threshold_m=float(train.miss_threshold_m),
+        debug_nan_at_step=int(train.get("debug_nan_at_step", -1)),
+        learning_rate=float(optim.learning_rate),
+        weight_decay=float(optim.weight_decay),
+        clip_norm=float(optim.clip_norm),
+        auto_matmul_dtype=config.model.get("matmul_dtype") == AUTO_MATMUL_DTYPE,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
 class Schedule:
     """Step counts of a run, from the config and the training split size."""
 

@@ -73,6 +73,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
     started = time.monotonic()
     workdir = run_config.check_workdir(workdir)
     run_config.validate_config(config)
+    settings = run_config.loop_settings(config)
     os.makedirs(workdir, exist_ok=True)
     chief = jax.process_index() == 0
     lock = WorkdirLock(workdir) if chief else contextlib.nullcontext()
@@ -81,11 +82,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
     with lock, _StopSignals() as stop:
         ckpts = Checkpoints(
             os.path.join(workdir, "checkpoints"),
-            keep=config.train.keep_checkpoints,
+            keep=settings.keep_checkpoints,
             best_metric=run_config.BEST_METRIC,
         )
         try:
-            return _train(config, workdir, ckpts, chief, stop, started)
+            return _train(config, settings, workdir, ckpts, chief, stop, started)
         finally:
             ckpts.wait()
             ckpts.close()
@@ -93,6 +94,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Any:
 
 def _train(
     config: ml_collections.ConfigDict,
+    settings: run_config.LoopSettings,
     workdir: str,
     ckpts: Checkpoints,
     chief: bool,
@@ -108,17 +110,17 @@ def _train(
     _, val_split = run_config.load_split(config, workdir, "val", progress=chief)
     sched = run_config.schedule(config, len(train_split))
     model = run_config.run_model(config, train_source.num_future)
-    if chief and config.model.get("matmul_dtype") == run_config.AUTO_MATMUL_DTYPE:
+    if chief and settings.auto_matmul_dtype:
         print(f"model.matmul_dtype='auto': {model.matmul_dtype} matmuls on this machine")
     tx, _ = training.make_optimizer(
-        config.optim.learning_rate,
-        config.optim.weight_decay,
+        settings.learning_rate,
+        settings.weight_decay,
         sched.warmup_steps,
         sched.total_steps,
-        clip_norm=config.optim.clip_norm,
+        clip_norm=settings.clip_norm,
     )
-    init_rng, train_rng = jax.random.split(jax.random.key(config.seed))
-    sample = train_split.batch(np.arange(min(len(train_split), config.train.batch_size)))
+    init_rng, train_rng = jax.random.split(jax.random.key(settings.seed))
+    sample = train_split.batch(np.arange(min(len(train_split), settings.batch_size)))
     start_step, data_state = 0, None
     if resuming:
         abstract = training.abstract_train_state(model, sample, tx, mesh)
@@ -143,24 +145,24 @@ def _train(
         run_config.write_config(workdir, config)
 
     train_step = training.make_train_step(
-        agent_drop_rate=config.train.agent_drop_rate,
-        cls_weight=config.train.cls_weight,
-        miss_threshold_m=config.train.miss_threshold_m,
+        agent_drop_rate=settings.agent_drop_rate,
+        cls_weight=settings.cls_weight,
+        miss_threshold_m=settings.miss_threshold_m,
     )
-    eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
+    eval_step = training.make_eval_step(model, miss_threshold_m=settings.miss_threshold_m)
     predict = make_predict_fn(model)
     baseline = evaluation.constant_velocity_metrics(
         val_split,
         train_source.dt,
-        config.train.eval_batch_size,
-        miss_threshold_m=config.train.miss_threshold_m,
+        settings.eval_batch_size,
+        miss_threshold_m=settings.miss_threshold_m,
     )
     print("constant-velocity baseline on val: " + evaluation.format_overall(baseline))
     writer = MetricWriter(workdir, start_step=start_step, enabled=chief)
     if start_step == 0:
         writer.write(0, {"baseline": {"val": evaluation.without_empty_groups(baseline)}})
     loop = _Loop(
-        config=config,
+        settings=settings,
         workdir=workdir,
         chief=chief,
         mesh=mesh,
@@ -173,7 +175,7 @@ def _train(
         val_split=val_split,
         baseline=baseline,
         stop=stop,
-        limit=_TimeLimit.from_config(config.train, started, sched.total_steps),
+        limit=_TimeLimit.from_settings(settings, started, sched.total_steps),
     )
     try:
         return loop.run(state, train_step, train_split, start_step, data_state)
@@ -185,7 +187,7 @@ def _train(
 class _Loop:
     """The training loop's collaborators (built once by ``train_and_evaluate``)."""
 
-    config: ml_collections.ConfigDict
+    settings: run_config.LoopSettings
     workdir: str
     chief: bool
     mesh: jax.sharding.Mesh
@@ -208,7 +210,7 @@ class _Loop:
         start_step: int,
         data_state: Mapping[str, Any] | None = None,
     ) -> Any:
-        train = self.config.train
+        train = self.settings
         total = self.sched.total_steps
         unchecked: list[tuple[int, Any]] = []  # device metrics not yet checked on the host
         window = _Window()  # host metrics since the last log row
@@ -225,18 +227,18 @@ class _Loop:
         feed = train_input.train_iterator(
             train_split,
             train.batch_size,
-            seed=self.config.seed,
+            seed=train.seed,
             start_step=start_step,
             state=data_state,
             process_index=jax.process_index(),
             process_count=jax.process_count(),
-            workers=train.get("loader_workers", 0),
-            threads=train.get("loader_threads", 2),
+            workers=train.loader_workers,
+            threads=train.loader_threads,
             prefetch=train.prefetch,
             transform=lambda item: (item[0], self._to_device(item[0], item[1])),
         )
         stop = self.stop
-        every_s = 60.0 * train.get("checkpoint_every_minutes", 0.0)
+        every_s = 60.0 * train.checkpoint_every_minutes
         last_save = time.monotonic()
         limit = self.limit
         if limit is not None:
@@ -331,7 +333,7 @@ class _Loop:
         return state.make() if isinstance(state, _FreshState) else state
 
     def _to_device(self, step: int, batch: Batch) -> Batch:
-        if step + 1 == self.config.train.debug_nan_at_step:  # the batch of update `step + 1`
+        if step + 1 == self.settings.debug_nan_at_step:  # the batch of update `step + 1`
             batch = poison_batch(batch)
         return sharding.shard_batch(batch, self.mesh)
 
@@ -359,7 +361,7 @@ class _Loop:
         return [(values, acc) for _, values, acc in host]
 
     def _evaluate(self, state: Any, step: int) -> dict[str, Any]:
-        train = self.config.train
+        train = self.settings
         params = state.params  # the tree view of the flat vector (a copy): take it once
         result = evaluation.evaluate_metrics(
             self.eval_step,
@@ -375,8 +377,8 @@ class _Loop:
         return result
 
     def _plot_predictions(self, params: Any, step: int) -> None:
-        num = min(self.config.train.num_eval_plot_scenes, len(self.val_split))
-        size = self.config.train.eval_batch_size
+        num = min(self.settings.num_eval_plot_scenes, len(self.val_split))
+        size = self.settings.eval_batch_size
         indices = np.concatenate([np.arange(num), np.full(max(size - num, 0), -1)])[:size]
         host = self.val_split.batch(indices)
         local = self.val_split.batch(
@@ -435,10 +437,10 @@ class _TimeLimit:
         self._first: tuple[float, float] | None = None  # (time, schedule share) after step 1
 
     @classmethod
-    def from_config(
-        cls, train: ml_collections.ConfigDict, started: float, total_steps: int
+    def from_settings(
+        cls, settings: run_config.LoopSettings, started: float, total_steps: int
     ) -> _TimeLimit | None:
-        minutes = train.get("time_limit_minutes", 0.0)
+        minutes = settings.time_limit_minutes
         return cls(started, 60.0 * minutes, total_steps) if minutes > 0 else None
 
     def describe(self) -> str:

@@ -8,6 +8,7 @@ XLA compilation cache and one tiny run with ``test_faults.py`` (``conftest.py``)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -18,7 +19,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from configs import mlp_baseline, tiny
-from hdgt_jax import evaluation, train_loop
+from hdgt_jax import evaluation, run_config, train_loop
 from hdgt_jax.data.cache import store as cache_store
 from tests.conftest import run_script
 
@@ -216,13 +217,28 @@ def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
     assert all(b <= a for a, b in zip(lrs[top:], lrs[top + 1 :], strict=False))
 
 
+def test_loop_settings_are_the_configs_values_typed():
+    config = tiny.get_config()
+    config.train.checkpoint_every_minutes = 2
+    settings = run_config.loop_settings(config)
+    assert settings.batch_size == config.train.batch_size and settings.seed == config.seed
+    assert settings.checkpoint_every_minutes == 2.0
+    assert isinstance(settings.checkpoint_every_minutes, float)
+    assert settings.learning_rate == config.optim.learning_rate
+    del config.train["checkpoint_every_minutes"]  # an older config file: the default
+    assert run_config.loop_settings(config).checkpoint_every_minutes == 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        settings.batch_size = 1
+
+
 def test_time_limit_schedule_follows_the_clock(monkeypatch):
     now = [100.0]
     monkeypatch.setattr(train_loop.time, "monotonic", lambda: now[0])
     config = tiny.get_config()
-    assert train_loop._TimeLimit.from_config(config.train, 0.0, 100) is None  # off by default
+    settings = run_config.loop_settings(config)
+    assert train_loop._TimeLimit.from_settings(settings, 0.0, 100) is None  # off by default
     config.train.time_limit_minutes = 1.0
-    limit = train_loop._TimeLimit.from_config(config.train, 100.0, 1000)
+    limit = train_loop._TimeLimit.from_settings(run_config.loop_settings(config), 100.0, 1000)
     now[0] = 120.0  # data preparation and compilation took 20 s of the 60
     assert limit.count(0) == 0  # the steps count until the first step is done
     limit.first_step_done(1)
