@@ -9,19 +9,18 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections.abc import Sequence
 
 from hdgt_jax import run_config
+from hdgt_jax.commands import common
 from hdgt_jax.timing.harness import format_report, run
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(
+    p = common.FlagParser(
         prog="hdgt-benchmark",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--workload", default="W", help="W, synthetic or a config file")
     p.add_argument("--layers", type=int, default=None, help="default: the workload's model")

@@ -1,14 +1,25 @@
-"""Shared behaviour of the command-line entry points: expected errors as one line, absl flag
-parsing with one-line errors, and the repository's ``configs`` package on ``sys.path`` (a
-config file such as ``configs/waymo.py`` imports ``configs.default``, also when a command runs
-as a console script from another directory)."""
+"""Shared behaviour of the command-line entry points: one flag style, one error style.
+
+* Flags: every command parses absl flags (``--name=value`` or ``--name value``, ``--[no]bool``,
+  ``--flagfile``). ``train.py``, ``evaluate.py``, ``hdgt-prepare`` and ``hdgt-ablations``
+  define them on absl's global ``FLAGS`` (for ``--config`` files and ``--config.a.b=v``
+  overrides: ``run_absl``); the other commands on a ``FlagParser`` of their own, so that they
+  can also be called in-process (``main(argv)``) any number of times.
+* Errors: an expected error (a bad flag value, path, config, dataset file, checkpoint, or a
+  workdir in use) is one line ``error: <message>`` on stderr and exit status 1
+  (``one_line_errors``); ``--verbosity=1`` shows the traceback instead.
+* The repository's ``configs`` package is importable (a config file such as
+  ``configs/waymo.py`` imports ``configs.default``), also when a command runs as a console
+  script from another directory.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import sys
-from collections.abc import Iterator
+import types
+from collections.abc import Iterator, Sequence
 
 from hdgt_jax.workdir_lock import WorkdirInUseError
 
@@ -36,10 +47,13 @@ def parse_flags(argv: list[str]) -> list[str]:
     """absl's flag parser (``app.run(main, flags_parser=common.parse_flags)``), with an unknown
     ``--config.a.b`` field reported in one line instead of ml_collections' traceback (absl
     already reports bad flag values in one line)."""
-    from absl import app
+    from absl import flags
 
     try:
-        return app.parse_flags_with_usage(argv)
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        print(f"error: {e} (--helpshort lists the flags)", file=sys.stderr)
+        sys.exit(1)
     except (AttributeError, KeyError) as e:
         if any(a.startswith("--verbosity") and not a.endswith("=0") for a in argv):
             raise
@@ -71,3 +85,82 @@ def run_absl(main) -> None:
 
     configs_importable()
     app.run(main, flags_parser=parse_flags)
+
+
+class FlagParser:
+    """absl flags with an ``argparse``-like front: ``add_argument`` then ``parse_args``.
+
+    Each parser defines its flags on a ``FlagValues`` of its own (no global state). Supported:
+    one positional list (``add_argument("paths", nargs="*")``), ``--name`` flags with
+    ``type=int`` / ``float``, ``choices`` (an enum), ``action="store_true"`` (a boolean),
+    ``default``, ``required`` and ``help``. ``parse_args`` returns a namespace whose
+    attributes are the flag names with ``_`` for ``-``; a bad flag is ``error: ...`` and exit
+    status 1, ``--help`` prints the description and the flags.
+    """
+
+    def __init__(self, prog: str, description: str = ""):
+        from absl import flags
+
+        self.prog, self.description = prog, description
+        self._values = flags.FlagValues()
+        self._names: list[str] = []
+        self._required: list[str] = []
+        self._positional: str | None = None
+
+    def add_argument(self, name: str, *, default=None, help: str = "", type=str, choices=None,
+                     action=None, required=False, nargs=None, metavar=None) -> None:  # fmt: skip
+        from absl import flags
+
+        del metavar
+        if not name.startswith("--"):
+            if nargs != "*":
+                raise ValueError(f"positional {name!r}: only nargs='*' is supported")
+            self._positional = name
+            return
+        flag = name[2:]
+        kwargs = {"flag_values": self._values}
+        if action == "store_true":
+            flags.DEFINE_boolean(flag, bool(default), help, **kwargs)
+        elif choices is not None:
+            flags.DEFINE_enum(flag, default, [str(c) for c in choices], help, **kwargs)
+        elif type is int:
+            flags.DEFINE_integer(flag, default, help, **kwargs)
+        elif type is float:
+            flags.DEFINE_float(flag, default, help, **kwargs)
+        else:
+            flags.DEFINE_string(flag, default, help, **kwargs)
+        self._names.append(flag)
+        if required:
+            self._required.append(flag)
+
+    def format_help(self) -> str:
+        flags_help = self._values.get_help(include_special_flags=False)
+        return f"usage: {self.prog} [flags]\n\n{self.description.strip()}\n\nflags:{flags_help}"
+
+    def parse_args(self, argv: Sequence[str] | None = None) -> types.SimpleNamespace:
+        from absl import flags
+
+        argv = list(sys.argv[1:] if argv is None else argv)
+        if "--help" in argv or "-h" in argv or "--helpshort" in argv:
+            print(self.format_help())
+            sys.exit(0)
+        try:
+            rest = self._values([self.prog, *argv])[1:]
+        except flags.Error as e:
+            _usage_error(self.prog, str(e))
+        missing = [f"--{n}" for n in self._required if self._values[n].value is None]
+        if missing:
+            _usage_error(self.prog, f"the flag {missing[0]} is required")
+        if rest and self._positional is None:
+            _usage_error(self.prog, f"unexpected arguments {rest}")
+        args = types.SimpleNamespace(
+            **{n.replace("-", "_"): self._values[n].value for n in self._names}
+        )
+        if self._positional is not None:
+            setattr(args, self._positional, rest)
+        return args
+
+
+def _usage_error(prog: str, message: str) -> None:
+    print(f"error: {message} (see {prog} --help)", file=sys.stderr)
+    sys.exit(1)

@@ -8,7 +8,6 @@ model code."""
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 
 from hdgt_jax.commands import common
@@ -20,10 +19,9 @@ from hdgt_jax.export import PARAMS_FILE, PROGRAM_FILE, SIGNATURE_FILE, export
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(
+    p = common.FlagParser(
         prog="hdgt-export",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--workdir", required=True, help="the training run (train.py --workdir)")
     p.add_argument("--out", required=True, help="directory to write the program into")

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
 
 from hdgt_jax.data.simulators.dataset_export import FORMATS, SIMULATORS, SPLITS, export_interaction
@@ -21,7 +20,7 @@ from hdgt_jax.data.simulators.dataset_export import FORMATS, SIMULATORS, SPLITS,
 def main(argv: Sequence[str] | None = None) -> None:
     from hdgt_jax.commands import common
 
-    parser = argparse.ArgumentParser(
+    parser = common.FlagParser(
         prog="hdgt-export-dataset",
         description="Writes synthetic scenes in a dataset's file layout.",
     )

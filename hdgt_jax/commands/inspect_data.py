@@ -24,7 +24,6 @@ real nodes and in-edges the padding keeps, over all scenes read.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
 import json
@@ -32,6 +31,7 @@ import os
 import re
 import sys
 from collections.abc import Iterable, Iterator
+from typing import Any
 
 from hdgt_jax.commands import common
 from hdgt_jax.data.datasets import registry
@@ -44,11 +44,10 @@ PRESETS = {"interaction": synthetic.INTERACTION_LIKE, "waymo": synthetic.WAYMO_L
 DATASETS = ("synthetic", *registry.DATASET_MODULES)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+def _parser() -> common.FlagParser:
+    p = common.FlagParser(
         prog="hdgt-inspect",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("paths", nargs="*", metavar="PATH", help="data files (not for synthetic)")
     p.add_argument("--dataset", default="synthetic", choices=DATASETS)
@@ -109,12 +108,9 @@ def loader_counts(meta) -> dict[str, dict[str, int]]:
 def _file_scenes(args) -> tuple[Iterator[Scene], int, int]:
     """Scenes of the PATHs of a file-based dataset, with its history / future lengths."""
     if not args.paths:
-        raise SystemExit(f"--dataset {args.dataset}: give at least one PATH")
+        raise ValueError(f"--dataset {args.dataset}: give at least one PATH")
     module = registry.dataset_module(args.dataset)
-    try:
-        kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
+    kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
     scenes = itertools.chain.from_iterable(
         module.scenes_from_path(path, **kwargs) for path in args.paths
     )
@@ -129,10 +125,10 @@ def main(argv: list[str] | None = None) -> None:
         _inspect(args)
 
 
-def _inspect(args: argparse.Namespace) -> None:
+def _inspect(args: Any) -> None:
     if args.dataset == "synthetic":
         if args.paths:
-            raise SystemExit("--dataset synthetic generates its scenes: no PATH")
+            raise ValueError("--dataset synthetic generates its scenes: no PATH")
         preset = PRESETS[args.preset]
         count = 5 if args.num_scenes is None else args.num_scenes
         scenes = iter(synthetic.generate(count, args.split, args.seed, preset))
@@ -164,7 +160,7 @@ def _config_graph(path: str, num_history: int, num_future: int) -> GraphConfig:
 
     spec = importlib.util.spec_from_file_location("inspected_config", path)
     if spec is None or spec.loader is None:
-        raise SystemExit(f"--config {path!r}: not a Python file")
+        raise ValueError(f"--config {path!r}: not a Python file")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return run_config.graph_config(module.get_config().data, num_history, num_future)

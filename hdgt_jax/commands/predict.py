@@ -20,12 +20,12 @@ after the last observed step (dt and the run are in the parquet schema metadata)
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import os
 import sys
 from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -38,11 +38,10 @@ DATASETS = ("synthetic", *registry.DATASET_MODULES)
 FORMATS = (".parquet", ".csv")
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+def _parser() -> common.FlagParser:
+    p = common.FlagParser(
         prog="hdgt-predict",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("paths", nargs="*", metavar="PATH", help="data files (not for synthetic)")
     p.add_argument("--workdir", required=True, help="the training run (train.py --workdir)")
@@ -67,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         run(args)
 
 
-def run(args: argparse.Namespace) -> None:
+def run(args: Any) -> None:
     """The CLI without argument parsing; ValueError on bad input."""
     from hdgt_jax.predictor import Predictor
 
@@ -115,7 +114,7 @@ def run(args: argparse.Namespace) -> None:
         )
 
 
-def _check_paths(args: argparse.Namespace) -> None:
+def _check_paths(args: Any) -> None:
     if args.dataset == "synthetic":
         if args.paths:
             raise ValueError("--dataset synthetic generates its scenes: give no PATH")
@@ -133,7 +132,7 @@ def _check_paths(args: argparse.Namespace) -> None:
             )
 
 
-def _scenes(args: argparse.Namespace, predictor) -> tuple[Iterable[Scene], int | None]:
+def _scenes(args: Any, predictor) -> tuple[Iterable[Scene], int | None]:
     """The scenes to predict and, where known, how many."""
     if args.dataset == "synthetic":
         data = predictor.config.data

@@ -52,7 +52,8 @@ def path_options() -> dict[str, tuple[str, str]]:
 
 
 def add_path_options(parser: Any) -> None:
-    """Adds every dataset's ``PATH_OPTIONS`` to an ``argparse`` parser (default None)."""
+    """Adds every dataset's ``PATH_OPTIONS`` to a command's parser (``add_argument``, default
+    None)."""
     for option, (help_text, _) in path_options().items():
         parser.add_argument(f"--{option}", default=None, help=help_text)
 
