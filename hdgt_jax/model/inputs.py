@@ -1,5 +1,5 @@
 """What the model reads: every ``SceneGraph`` field is a model input group or listed as
-not one. tests/test_sensitivity.py checks both lists against the ``SceneGraph`` fields and
+not one. tests/model/test_sensitivity.py checks both lists against the ``SceneGraph`` fields and
 proves that every input group changes the targets' outputs (and that the inert ones do not)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from hdgt_jax.enums import EDGE_TYPES
 
 # ----------------------------------------------------------------------------------------
 # What the model reads: every SceneGraph field is a model input group or listed as not one.
-# tests/test_sensitivity.py checks both lists against the SceneGraph fields and proves that
+# tests/model/test_sensitivity.py checks both lists against the SceneGraph fields and proves that
 # every input group changes the targets' outputs (and that the inert ones do not).
 # ----------------------------------------------------------------------------------------
 

@@ -8,7 +8,7 @@ Waymo's file: ``MotionChallengeSubmission``, ``ChallengeScenarioPredictions`` (o
 ``Trajectory`` and the joint messages ``JointPrediction``, ``ScoredJointTrajectory``,
 ``ObjectTrajectory`` (declared so that the oneof is whole; the motion challenge uses
 ``single_predictions``). The bytes are Waymo's wire format, so the leaderboard's parser
-reads them (``tests/test_waymo_submission.py`` walks them by hand).
+reads them (``tests/data/datasets/test_waymo_submission.py`` walks them by hand).
 
 What ``write`` puts in, following the official format:
 

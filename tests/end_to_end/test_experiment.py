@@ -23,7 +23,7 @@ from hdgt_jax import evaluation, run_config, train_loop
 from hdgt_jax.data.cache import store as cache_store
 from tests.conftest import run_script
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STEPS = 8  # tiny: num_steps 8, log and evaluate every 2, checkpoint every 4
 
 

@@ -436,7 +436,7 @@ def test_left_right_edges_stay_inside_the_stretch_the_map_states():
         return [(x[v], x[int(e.src[v, k])]) for v, k in zip(*np.nonzero(e.mask), strict=True)]
 
     assert len(left_edges(None)) == 10
-    # The repair pass mirrors the span onto lane 2's right link (tests/test_repair.py).
+    # The repair pass mirrors the span onto lane 2's right link (tests/data/test_repair.py).
     got = left_edges((30.0, 60.0, 30.0, 60.0))
     assert sorted(piece[0] for piece, _ in got) == pytest.approx([30.0, 40.0, 50.0])
     for (a0, a1), (b0, b1) in got:
@@ -789,7 +789,7 @@ def test_the_first_bad_lane_and_sign_are_named_when_several_are_bad():
 # ----------------------------------------------------------------------------------------
 
 _LANE_SETS = ("lane_next", "lane_prev", "lane_left", "lane_right")
-_INTERACTION = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+_INTERACTION = pathlib.Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures"
 _INTERACTION = _INTERACTION / "interaction"
 
 

@@ -26,7 +26,7 @@ from hdgt_jax.enums import AgentType, BoundaryType, LaneType, SignType
 from hdgt_jax.scene import Agents, Scene
 from tests.scene_factory import transform_scene
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures"
 AV2_DIR = FIXTURES / "argoverse2"
 SID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 SCENARIO_DIR = AV2_DIR / SID

@@ -33,7 +33,7 @@ from hdgt_jax.logging_utils import read_metrics
 from hdgt_jax.workdir_lock import LOCK_FILE, WorkdirInUseError, WorkdirLock
 from tests.conftest import run_script
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STEPS = 8  # configs/tiny.py
 # The flags of every run of the module: the tiny config, checkpointing every other step.
 FLAGS = ("--config=configs/tiny.py", "--config.train.checkpoint_every=2")

@@ -21,7 +21,7 @@ from tests.scene_factory import random_scene
 
 lanelet2 = pytest.importorskip("lanelet2")
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures"
 DIR = FIXTURES / "interaction"
 TEST_CSV = DIR / "TestScenarioForScripts_vehicle_tracks_000.csv"
 TEST_OSM = DIR / "TestScenarioForScripts.osm"

@@ -16,7 +16,7 @@ from configs import waymo as waymo_config
 from hdgt_jax import run_config
 from hdgt_jax.commands.prepare import prepare
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FIXTURES = REPO.parent / "shared" / "fixtures"
 
 

@@ -43,7 +43,7 @@ def test_plot_with_predictions(tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 10_000
 
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
+FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures"
 REAL_PATHS = {
     "waymo": [str(FIXTURES / "waymo" / "womd_real_scenario_a.tfrecord")],
     "argoverse2": [str(FIXTURES / "argoverse2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151")],

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 NUM_SCENES = 1000
 CAP_MB = 6.0  # resident memory a phase may add; the split's padded graphs take ~10.7 MB
 

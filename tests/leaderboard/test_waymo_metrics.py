@@ -13,7 +13,7 @@ import pytest
 
 from hdgt_jax.leaderboard import waymo
 
-SHARED = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+SHARED = pathlib.Path(__file__).resolve().parents[2] / ".." / "shared" / "fixtures"
 FIXTURES = SHARED / "metrics"
 WAYMO = SHARED / "waymo"
 TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "cyclist"}

@@ -85,7 +85,7 @@ SWITCHES = {
 }
 CONFIG_FILES = sorted(
     os.path.splitext(os.path.basename(p))[0]
-    for p in glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "*.py"))
+    for p in glob.glob(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "*.py"))
     if not p.endswith("__init__.py")
 )
 

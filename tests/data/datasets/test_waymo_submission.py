@@ -32,9 +32,9 @@ from hdgt_jax.data.datasets import waymo_proto as wp
 from hdgt_jax.data.datasets import waymo_submission as ws
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.predictor import placeholder_scene, run_steps
-from tests.test_waymo import _fields
+from tests.data.datasets.test_waymo import _fields
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 FIXTURES = REPO.parent / "shared" / "fixtures" / "waymo"
 if not FIXTURES.is_dir():
     pytest.skip(f"the fixture folder {FIXTURES} is missing", allow_module_level=True)

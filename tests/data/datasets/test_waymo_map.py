@@ -20,7 +20,7 @@ from hdgt_jax.data.datasets import waymo_proto as wp
 from hdgt_jax.data.polylines import arc_length
 from hdgt_jax.enums import BoundaryType
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "waymo"
+FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures" / "waymo"
 REAL_A = "womd_real_scenario_a.tfrecord"
 REAL_B = "womd_real_scenario_b.tfrecord"
 AV2 = "av2_0a1e6f0a.tfrecord"

@@ -24,7 +24,7 @@ from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.enums import AgentType, SignType
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "waymo"
+FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures" / "waymo"
 AV2 = "av2_0a1e6f0a.tfrecord"
 REAL_A = "womd_real_scenario_a.tfrecord"
 REAL_B = "womd_real_scenario_b.tfrecord"

@@ -18,7 +18,7 @@ from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.enums import AgentType, LaneType, SignType
 
-FIXTURES = pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures"
+FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures"
 DIR = FIXTURES / "interaction"
 TEST_CSV = DIR / "TestScenarioForScripts_vehicle_tracks_000.csv"
 TEST_OSM = DIR / "TestScenarioForScripts.osm"

@@ -21,7 +21,7 @@ from hdgt_jax.data.datasets import argoverse2, interaction, registry, waymo
 from hdgt_jax.data.graph import build_graph
 from tests.scene_factory import transform_scene
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[3]
 FIXTURES = REPO.parent / "shared" / "fixtures"
 if not FIXTURES.is_dir():
     pytest.skip(f"the fixture folder {FIXTURES} is missing", allow_module_level=True)
@@ -254,7 +254,7 @@ def test_dataset_config_trains_evaluates_and_submits(dataset, tmp_path, capsys):
     saved = json.loads((workdir / "eval" / "val_latest.json").read_text())
     assert saved["benchmark"]["selection"] == bench["selection"]
     if dataset == "waymo":
-        return  # the Waymo submission: tests/test_waymo_submission.py
+        return  # the Waymo submission: tests/data/datasets/test_waymo_submission.py
     sub = tmp_path / ("sub.parquet" if dataset == "argoverse2" else "sub")
     test = evaluation.evaluate(
         config, str(workdir), split="test", submission=str(sub), progress=False
