@@ -68,7 +68,12 @@ def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = No
     template = records.graph_to_arrays(predictor.example_batch())
     inputs = {k: v for k, v in template.items() if _is_input(k)}
     params = flatten_params(jax.device_get(predictor.params))
-    program = _program(predictor.predict_fn, template)
+    from hdgt_jax import inference  # here: ``load`` runs without the model code
+
+    # The model's function itself, not the jitted predict_fn: a jit inside the exported
+    # program may not carry compiler options (the CPU's classic emitters), and the program
+    # is compiled again where it is loaded.
+    program = _program(inference.predict_function(predictor.model), template)
     platforms = tuple(platforms or (jax.export.default_export_platform(),))
     exported = jax.export.export(program, platforms=platforms)(_specs(params), _specs(inputs))
     os.makedirs(out_dir, exist_ok=True)

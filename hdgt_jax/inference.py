@@ -26,6 +26,13 @@ def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
     float64, for the dataset's global frame); rows with ``target_mask`` False are not
     prediction targets (padding or context agents) and should be ignored.
     """
+    return jax.jit(predict_function(model), compiler_options=host_memory.compile_options())
+
+
+def predict_function(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
+    """``make_predict_fn``'s function before ``jax.jit``: for callers that trace it inside a
+    program of their own (``hdgt_jax.export``; compiler options belong to the outermost
+    jit only)."""
 
     def predict(params, batch: Batch) -> Prediction:
         traj, logits = batching.apply_batch(model.apply, params, batch)
@@ -40,4 +47,4 @@ def make_predict_fn(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
             target_mask=batch.agent_is_target,
         )
 
-    return jax.jit(predict, compiler_options=host_memory.compile_options())
+    return predict

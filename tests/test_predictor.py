@@ -322,9 +322,20 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     predictor, tmp_path, monkeypatch
 ):
     directory = tmp_path / "exported"
-    returned = export_lib.export(predictor, str(directory))
+    # The README's command as a user runs it: a plain environment, without the suite's
+    # XLA_FLAGS (with them the model's programs take no compiler options, which once hid an
+    # export that failed for every user: a nested jit may not carry them).
+    plain = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    done = subprocess.run(
+        [sys.executable, "-m", "hdgt_jax.commands.export", f"--workdir={predictor.workdir}",
+         "--checkpoint=latest", f"--batch-size={BATCH}", f"--out={directory}"],
+        cwd=REPO, env={**plain, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"wrote {directory}: {export_lib.PROGRAM_FILE}" in done.stdout
     sig = json.loads((directory / export_lib.SIGNATURE_FILE).read_text())
-    assert sig == json.loads(json.dumps(returned))
+    assert sig == json.loads(json.dumps(export_lib.export(predictor, str(tmp_path / "again"))))
     assert sig["jax_version"] == jax.__version__ and sig["batch_size"] == BATCH
     assert (sig["dt"], sig["num_history"], sig["num_future"], sig["num_modes"]) == (0.1, 10, 30, 3)
     assert sig["graph_config"]["max_agents"] == 6 and sig["run"]["step"] == 4

@@ -33,16 +33,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="the model's matmul_dtype (default: the workload's config)",
     )
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+    p.add_argument("--verbosity", type=int, default=0, help="1: tracebacks for errors")
     args = p.parse_args(argv)
-    if args.batch_size < 1 or args.repeats < 1:
-        raise SystemExit("error: --batch-size and --repeats must be >= 1")
-    result = run(
-        args.workload,
-        layers=args.layers,
-        batch_size=args.batch_size,
-        repeats=args.repeats,
-        matmul_dtype=args.matmul_dtype,
-    )
+    with common.one_line_errors(args.verbosity >= 1):
+        if args.batch_size < 1 or args.repeats < 1:
+            raise ValueError("--batch-size and --repeats must be >= 1")
+        result = run(
+            args.workload,
+            layers=args.layers,
+            batch_size=args.batch_size,
+            repeats=args.repeats,
+            matmul_dtype=args.matmul_dtype,
+        )
     print(json.dumps(result) if args.json else format_report(result))
 
 

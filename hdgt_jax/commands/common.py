@@ -140,6 +140,7 @@ class FlagParser:
     def parse_args(self, argv: Sequence[str] | None = None) -> types.SimpleNamespace:
         from absl import flags
 
+        configs_importable()  # a --config file may import the configs package
         argv = list(sys.argv[1:] if argv is None else argv)
         if "--help" in argv or "-h" in argv or "--helpshort" in argv:
             print(self.format_help())

@@ -87,3 +87,24 @@ def test_inspect_errors_name_the_file_in_one_line(tmp_path, capsys):
         inspect_data.main(["--dataset", "waymo", str(bad), "--verbosity", "1"])
     with pytest.raises(SystemExit, match="--num-scenes must be >= 1, got 0"):
         inspect_data.main(["--dataset", "synthetic", "--num-scenes", "0"])
+
+
+def test_a_config_file_works_from_any_directory_in_a_plain_shell(tmp_path):
+    """``--config configs/waymo.py`` imports ``configs.default``: the command puts the
+    repository on the path itself, as a console script run from elsewhere needs."""
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    plain = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PYTHONPATH")}
+    done = subprocess.run(
+        [sys.executable, "-m", "hdgt_jax.commands.inspect_data", "--dataset=waymo",
+         *REAL_PATHS["waymo"], f"--config={repo / 'configs' / 'waymo.py'}", "--coverage"],
+        cwd=tmp_path, env={**plain, "JAX_PLATFORMS": "cpu"}, capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    row = json.loads(done.stdout.splitlines()[0])
+    assert row["scene_id"] == "637f20cafde22ff8" and row["num_lanes"] > 0
+    assert "padding coverage" in done.stdout
