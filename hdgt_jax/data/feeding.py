@@ -13,9 +13,7 @@ from typing import Any
 import numpy as np
 
 from hdgt_jax.batch import Batch
-from hdgt_jax.data.cache.store import (
-    CachedSplit,
-)
+from hdgt_jax.data.cache.store import CachedSplit
 from hdgt_jax.sharding import check_divisible
 
 # ----------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import numpy as np
 
 from hdgt_jax.batch import SceneGraph
 from hdgt_jax.data.cache import records
+from hdgt_jax.data.datasets.base import jsonable
 from hdgt_jax.data.graph_config import GraphConfig
 
 if TYPE_CHECKING:
@@ -32,7 +33,6 @@ from hdgt_jax.data.cache.store import (
     _file_sha256,
     _first_line,
     cache_key,
-    jsonable,
 )
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from hdgt_jax.batch import Batch
 from hdgt_jax.data.cache import records
+from hdgt_jax.data.datasets.base import jsonable
 from hdgt_jax.data.graph_config import GraphConfig
 
 if TYPE_CHECKING:
@@ -277,16 +278,3 @@ def _file_sha256(path: str) -> str:
 def _first_line(error: BaseException) -> str:
     text = str(error).strip()
     return text.splitlines()[0][:500] if text else type(error).__name__
-
-
-def jsonable(value: Any) -> Any:
-    """Makes dataclass dicts JSON-stable (int keys -> str, tuples -> lists, numpy -> python)."""
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value

@@ -8,6 +8,8 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from typing import Any, Protocol
 
+import numpy as np
+
 from hdgt_jax.scene import Scene
 
 
@@ -54,3 +56,17 @@ class DatasetModule(Protocol):
     ) -> SceneSource: ...
 
     def scenes_from_path(self, path: str, **options: Any) -> Iterator[Scene]: ...
+
+
+def jsonable(value: Any) -> Any:
+    """Makes dataclass dicts JSON-stable (int keys -> str, tuples -> lists, numpy -> python):
+    what ``SceneSource.describe`` returns goes into cache keys and manifests."""
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value

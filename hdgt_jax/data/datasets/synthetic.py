@@ -6,9 +6,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from hdgt_jax.data.cache.store import (
-    jsonable,
-)
+from hdgt_jax.data.datasets.base import jsonable
 from hdgt_jax.scene import Scene
 
 
