@@ -8,7 +8,7 @@ writes into DIR:
 * ``predict.jaxexport``: the serialised StableHLO of ``program(params, inputs) -> outputs``
   for a fixed batch size B and the run's padding (``jax.export``, one program per listed
   platform). ``params`` is a flat dict ``{"agent_encoder/...": array}``, ``inputs`` a flat
-  dict of the model inputs of a ``Batch`` (``pipeline.graph_to_arrays`` names, e.g.
+  dict of the model inputs of a ``Batch`` (``cache.records.graph_to_arrays`` names, e.g.
   ``agent_hist``, ``edges/lane2agent/pose``; labels and bookkeeping fields are not inputs),
   ``outputs`` ``{"trajectories", "probabilities", "target_mask"}`` as in ``Prediction``.
 * ``params.npz``: the checkpoint's parameters, saved beside the program rather than baked in
@@ -45,7 +45,7 @@ PROGRAM_FILE = "predict.jaxexport"
 PARAMS_FILE = "params.npz"
 SIGNATURE_FILE = "signature.json"
 OUTPUTS = ("trajectories", "probabilities", "target_mask")
-# Batch fields the model never reads (``types.NOT_INPUTS``: labels and bookkeeping); the
+# Batch fields the model never reads (``model.inputs.NOT_INPUTS``: labels and bookkeeping); the
 # program fills them with zeros, so callers need not give them.
 NOT_FED = (
     "agent_future",

@@ -186,7 +186,7 @@ def load_split(
     """The scene source and the preprocessed (cached) graphs of a split.
 
     ``num_workers`` (default ``config.data.num_workers``) and ``preprocess_options``
-    (``runner``, ``beam_args``, ``log``) go to ``pipeline.preprocess``.
+    (``runner``, ``beam_args``, ``log``) go to ``cache.build.preprocess``.
     """
     source = scene_source(config, split, workdir)
     cfg = graph_config(config.data, source.num_history, source.num_future)

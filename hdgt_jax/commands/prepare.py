@@ -56,7 +56,7 @@ def prepare(
     """Builds (or reuses) the cache of each split; returns one summary dict per split.
 
     ``num_workers`` < 0 takes ``config.data.num_workers``; ``runner`` / ``beam_args`` as in
-    ``pipeline.preprocess``. The summary comes from the manifest (no scene is read).
+    ``cache.build.preprocess``. The summary comes from the manifest (no scene is read).
     """
     if not (config.data.cache_dir or workdir):
         raise ValueError("set --workdir or --config.data.cache_dir: where should the cache go?")

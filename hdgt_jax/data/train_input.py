@@ -6,8 +6,8 @@ Step s is batch ``s % steps_per_epoch`` of epoch ``s // steps_per_epoch``. An ep
 is ``grain.MapDataset.range(N).shuffle(seed)`` reseeded per epoch (``repeat``), so it is a
 pure function of ``(seed, epoch)``: the same on every process and for any number of loader
 workers. The global batch of a step is the same however many processes there are; process p
-reads the p-th block of it (``pipeline.process_slice``), which feeds the p-th block of
-devices (``pipeline.shard_batch``). The last batch of an epoch is filled with padding scenes
+reads the p-th block of it (``feeding.process_slice``), which feeds the p-th block of
+devices (``sharding.shard_batch``). The last batch of an epoch is filled with padding scenes
 (index -1, ``cache.SceneReader.batch``), so every step has the same shapes.
 
 ``train_iterator`` yields ``(step, batch)``; its ``get_state()`` after a step (JSON: grain's

@@ -1,4 +1,4 @@
-"""Preprocessing as an Apache Beam pipeline: the shards of ``cache.build_shard``, one
+"""Preprocessing as an Apache Beam pipeline: the shards of ``shards.build_shard``, one
 element of work each, on any Beam runner (DirectRunner locally; Dataflow, Flink or Spark on a
 cluster). Needs the ``beam`` extra (``pip install -e ".[beam]"``).
 
@@ -6,7 +6,7 @@ The pipeline is ``Create(tasks) | Reshuffle | FlatMap(build)``: every task build
 writes its ArrayRecord shard and a small JSON summary next to it in the (temporary) cache
 directory, which every worker must be able to write (a shared file system or a mounted
 bucket). The driver then reads the summaries back and writes the manifest
-(``cache.write_manifest``), exactly as the local runner does, so both give the same cache.
+(``shards.write_manifest``), exactly as the local runner does, so both give the same cache.
 A task that fails for another reason than its data is retried in the worker; the runner's own
 retries (a lost worker) repeat the same deterministic task.
 """

@@ -432,7 +432,7 @@ def _file_info(path: str, root: str) -> tuple[str, int, int]:
 
 @dataclasses.dataclass(frozen=True)
 class InteractionSource:
-    """INTERACTION scenes by index (``pipeline.SceneSource``); picklable: it holds paths only
+    """INTERACTION scenes by index (``datasets.base.SceneSource``); picklable: it holds paths only
     and parses track files and maps lazily (small per-process LRUs).
 
     Attributes:

@@ -11,7 +11,7 @@ recipes that must work on data read from files.
 and ``DIR/export.json`` (what was written and how; see ``export_interaction``).
 
 Scenes are scenes ``0 .. N-1`` of the synthetic stream ``(split, seed)`` of a generator preset,
-exactly as a synthetic training run sees them (``pipeline.SyntheticSource``), or with
+exactly as a synthetic training run sees them (``datasets.synthetic.SyntheticSource``), or with
 ``--simulator kinematic`` of the independent simulator ``hdgt_jax.data.simulators.kinematic`` (other
 roads, driver models and noise: for checking that a recipe is not tuned to one generator).
 The k-th scene written in a split becomes case ``k // S + 1`` of scenario

@@ -54,7 +54,7 @@ _SPLIT_IDS = {s: i for i, s in enumerate(SPLITS)}
 @dataclasses.dataclass
 class KinematicSource:
     """Scenes ``0 .. num_scenes - 1`` of the stream ``(split, seed)`` (like
-    ``pipeline.SyntheticSource``)."""
+    ``datasets.synthetic.SyntheticSource``)."""
 
     split: str
     num_scenes: int
