@@ -29,8 +29,8 @@ import numpy as np
 import tqdm
 from jax.experimental import multihost_utils
 
+from hdgt_jax import files, run_config, sharding, training
 from hdgt_jax import metrics as metrics_lib
-from hdgt_jax import run_config, sharding, training
 from hdgt_jax.batch import Batch, Prediction
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding
@@ -439,9 +439,12 @@ def evaluate(
         os.makedirs(eval_dir, exist_ok=True)
         name = f"baseline_{baseline}" if baseline else checkpoint
         stem = os.path.join(eval_dir, f"{split}_{name}")
-        with open(stem + ".json", "w") as f:
+        # Each file whole or not at all, the rows first: a failed write leaves the previous
+        # pair as it was (a JSON never describes rows that are not there).
+        with files.atomic_file(stem + ".npz", "wb") as f:
+            np.savez(f, **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+        with files.atomic_file(stem + ".json") as f:
             json.dump(json_safe(out), f, indent=2, allow_nan=False)
-        np.savez(stem + ".npz", **{k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
         print(f"wrote {stem}.json and {stem}.npz")
         if submission:
             merged = {k: np.concatenate([t[k] for t in targets]) for k in targets[0]}

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hdgt_jax import host_memory
+from hdgt_jax import files, host_memory
 from hdgt_jax.batch import Batch, Prediction, SceneGraph, collate
 from hdgt_jax.data.cache import records
 from hdgt_jax.data.graph_config import GraphConfig
@@ -65,6 +65,15 @@ NOT_FED = (
 def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = None) -> dict:
     """Writes the program, parameters and signature of a ``hdgt_jax.Predictor`` (its batch
     size) into ``out_dir``; returns the signature."""
+    if os.path.isdir(out_dir):  # replaced as a whole below: only an export may stand there
+        others = sorted(set(os.listdir(out_dir)) - {PROGRAM_FILE, PARAMS_FILE, SIGNATURE_FILE})
+        if others:
+            raise ValueError(
+                f"{out_dir}: not an export directory (it holds {others[:5]}); export into a "
+                "new or empty directory, or one a previous export wrote"
+            )
+    elif os.path.exists(out_dir):
+        raise ValueError(f"{out_dir}: exists and is not a directory")
     template = records.graph_to_arrays(predictor.example_batch())
     inputs = {k: v for k, v in template.items() if _is_input(k)}
     params = flatten_params(jax.device_get(predictor.params))
@@ -76,10 +85,6 @@ def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = No
     program = _program(inference.predict_function(predictor.model), template)
     platforms = tuple(platforms or (jax.export.default_export_platform(),))
     exported = jax.export.export(program, platforms=platforms)(_specs(params), _specs(inputs))
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, PROGRAM_FILE), "wb") as f:
-        f.write(exported.serialize())
-    np.savez(os.path.join(out_dir, PARAMS_FILE), **params)
     outputs = jax.tree.unflatten(exported.out_tree, exported.out_avals)
     signature = {
         "format": FORMAT_VERSION,
@@ -106,8 +111,13 @@ def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = No
             "dataset": predictor.config.data.dataset,
         },
     }
-    with open(os.path.join(out_dir, SIGNATURE_FILE), "w") as f:
-        json.dump(signature, f, indent=1)
+    # The directory as a whole: a failing (re-)export leaves a previous export as it was.
+    with files.atomic_directory(out_dir) as tmp:
+        with open(os.path.join(tmp, PROGRAM_FILE), "wb") as f:
+            f.write(exported.serialize())
+        np.savez(os.path.join(tmp, PARAMS_FILE), **params)
+        with open(os.path.join(tmp, SIGNATURE_FILE), "w") as f:
+            json.dump(signature, f, indent=1)
     return signature
 
 

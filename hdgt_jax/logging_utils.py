@@ -12,6 +12,8 @@ from typing import Any
 from matplotlib.figure import Figure  # no pyplot: no global backend state, no display needed
 from tensorboardX import SummaryWriter
 
+from hdgt_jax import files
+
 
 def flatten(metrics: Mapping[str, Any], prefix: str = "") -> dict[str, float]:
     """``{"val": {"overall": {"minADE": 1}}}`` -> ``{"val/overall/minADE": 1.0}``."""
@@ -36,6 +38,8 @@ class MetricWriter:
     def __init__(self, workdir: str, *, start_step: int = 0, enabled: bool = True):
         self.path = os.path.join(workdir, "metrics.jsonl")
         self.enabled = enabled
+        if enabled:  # a link's target, some other file of the user's, is not rewritten
+            files.refuse_symlink(self.path, "metrics log")
         self.rows: list[dict[str, Any]] = (
             [row for row in read_metrics(self.path) if row["step"] <= start_step]
             if start_step > 0
@@ -44,7 +48,7 @@ class MetricWriter:
         if not enabled:
             self._tb = None
             return
-        with open(self.path, "w") as f:
+        with files.atomic_file(self.path) as f:
             for row in self.rows:
                 f.write(json.dumps(row) + "\n")
         self._tb = SummaryWriter(logdir=os.path.join(workdir, "tensorboard"))

@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import ml_collections
 
-from hdgt_jax import training
+from hdgt_jax import files, training
 from hdgt_jax.batch import Batch
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding
@@ -272,7 +272,7 @@ def check_eval_config(workdir: str, config: ml_collections.ConfigDict) -> None:
 
 
 def write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
-    with open(os.path.join(workdir, CONFIG_FILE), "w") as f:
+    with files.atomic_file(os.path.join(workdir, CONFIG_FILE)) as f:
         json.dump(config.to_dict(), f, indent=2, sort_keys=True)
 
 

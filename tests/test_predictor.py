@@ -373,3 +373,26 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     monkeypatch.setattr(host_memory, "compile_options", lambda: {"xla_cpu_no_such_option": 1})
     with pytest.raises(Exception, match="xla_cpu_no_such_option"):
         export_lib.load(str(directory))(records.graph_to_arrays(batch))
+
+
+def test_a_failed_re_export_keeps_the_working_export(predictor, tmp_path, monkeypatch):
+    directory = tmp_path / "exported"
+    export_lib.export(predictor, str(directory))
+    before = {n: (directory / n).read_bytes() for n in os.listdir(directory)}
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(export_lib.np, "savez", full_disk)
+    with pytest.raises(OSError, match=f"cannot write {directory}: No space left"):
+        export_lib.export(predictor, str(directory))
+    monkeypatch.undo()
+    assert {n: (directory / n).read_bytes() for n in os.listdir(directory)} == before
+    assert sorted(os.listdir(tmp_path)) == ["exported"]  # no temporary directory left
+    assert export_lib.load(str(directory)).batch_size == BATCH
+    # A directory of other files is not an export to replace.
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(ValueError, match=r"mine: not an export directory.*notes.txt"):
+        export_lib.export(predictor, str(tmp_path / "mine"))
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"

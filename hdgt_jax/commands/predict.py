@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from hdgt_jax import files
 from hdgt_jax.commands import common
 from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.datasets import synthetic as synthetic_dataset
@@ -212,17 +213,17 @@ def write_table(path: str, columns: dict[str, np.ndarray], metadata: dict) -> No
     table = pa.table(
         {k: pa.array(v.tolist() if v.dtype == object else v) for k, v in columns.items()}
     )
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    if path.lower().endswith(".parquet"):
-        import pyarrow.parquet as pq
+    # Whole or not at all: a failing write leaves a previous file of that name as it was.
+    with files.atomic_file(path, "wb") as f:
+        if path.lower().endswith(".parquet"):
+            import pyarrow.parquet as pq
 
-        table = table.replace_schema_metadata({"hdgt_jax": json.dumps(metadata)})
-        pq.write_table(table, path)
-    else:
-        import pyarrow.csv as pcsv
+            table = table.replace_schema_metadata({"hdgt_jax": json.dumps(metadata)})
+            pq.write_table(table, f)
+        else:
+            import pyarrow.csv as pcsv
 
-        pcsv.write_csv(table, path, pcsv.WriteOptions(quoting_style="needed"))
+            pcsv.write_csv(table, f, pcsv.WriteOptions(quoting_style="needed"))
 
 
 def save_plot(directory: str, prediction, graph) -> str:

@@ -96,6 +96,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from hdgt_jax import files
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.enums import AgentType, BoundaryType, LaneType, SignType
@@ -969,7 +970,8 @@ def write_submission(path: str, rows: SubmissionRows | Mapping[str, Any]) -> pa.
         }
     )
     try:
-        pq.write_table(table, path)
+        with files.atomic_file(path, "wb") as f:
+            pq.write_table(table, f)
     except OSError as e:
         raise ValueError(f"{path}: cannot write the submission ({e})") from None
     return table

@@ -65,6 +65,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hdgt_jax import files
 from hdgt_jax.data.datasets import lanelet_map
 from hdgt_jax.data.datasets.interaction_csv import (
     Tracks,
@@ -653,7 +654,7 @@ def write_submission(out_dir: str, rows: Mapping[str, Any], *, multi_agent: bool
         index = np.flatnonzero(scenario == name)
         index = index[np.lexsort((a["track_id"][index], a["case_id"][index]))]
         path = os.path.join(out_dir, f"{name}_sub.csv")
-        with open(path, "w", newline="") as f:
+        with files.atomic_file(path, newline="") as f:
             writer = csv.writer(f)
             writer.writerow(header)
             for i in index:

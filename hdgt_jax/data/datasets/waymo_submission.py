@@ -55,6 +55,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 
+from hdgt_jax import files
 from hdgt_jax.data.datasets import tfrecord
 from hdgt_jax.data.datasets import waymo_proto as wp
 
@@ -468,15 +469,8 @@ def _write_archive(out: str, files: Mapping[str, bytes]) -> None:
 def _write_atomic(path: str, write_to: Callable[[Any], None]) -> None:
     """Calls ``write_to(binary file)`` on a temporary file next to ``path``, then renames it
     to ``path``: a reader sees the old file or the whole new one, never a part."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    partial = f"{path}.partial-{os.getpid()}"
-    try:
-        with open(partial, "wb") as f:
-            write_to(f)
-        os.replace(partial, path)
-    finally:
-        if os.path.exists(partial):
-            os.remove(partial)
+    with files.atomic_file(path, "wb") as f:
+        write_to(f)
 
 
 def read(path: str) -> dict[str, Any]:
