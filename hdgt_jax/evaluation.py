@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import contextlib
+import hashlib
 import importlib
 import json
 import math
@@ -273,6 +274,28 @@ def write_submission(
 # ----------------------------------------------------------------------------------------
 
 
+def config_hash(config: Mapping[str, Any]) -> str:
+    """12 hex digits of the SHA-256 of a config's JSON (the same for a ConfigDict and the
+    ``config.json`` it was saved as)."""
+    tree = json.loads(json.dumps(dict(config), sort_keys=True, default=str))
+    return hashlib.sha256(json.dumps(tree, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def config_record(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+    """What an evaluation was computed with: the config's hash, whether it is the run's own
+    (``workdir/config.json``), and its data section (the padding among it)."""
+    own = os.path.join(workdir, run_config.CONFIG_FILE)
+    run_hash = None
+    if os.path.exists(own):
+        run_hash = config_hash(run_config.load_run_config(workdir).to_dict())
+    this = config_hash(config.to_dict())
+    return {
+        "hash": this,
+        "is_the_runs": run_hash is None or run_hash == this,
+        "data": json.loads(json.dumps(config.data.to_dict(), default=str)),
+    }
+
+
 def evaluate_metrics(
     eval_step: Any,
     params: Any,
@@ -417,6 +440,7 @@ def evaluate(
         "checkpoint": None if restore is None else str(checkpoint),
         "step": None if step is None else int(step),
         "selection": dict(GENERIC_SELECTION),
+        "config": config_record(config, workdir),
     }
     if baseline:
         out["baseline"] = baseline
@@ -438,6 +462,8 @@ def evaluate(
         eval_dir = os.path.join(workdir, "eval")
         os.makedirs(eval_dir, exist_ok=True)
         name = f"baseline_{baseline}" if baseline else checkpoint
+        if not out["config"]["is_the_runs"]:  # never in place of the run's own results
+            name += f"_config-{out['config']['hash']}"
         stem = os.path.join(eval_dir, f"{split}_{name}")
         # Each file whole or not at all, the rows first: a failed write leaves the previous
         # pair as it was (a JSON never describes rows that are not there).

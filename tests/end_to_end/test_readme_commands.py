@@ -80,6 +80,11 @@ def runs(tmp_path_factory) -> dict[str, subprocess.CompletedProcess | Path]:
     out["train"] = _run("train.py", f"--workdir={w}", TINY, "--config.train.num_steps=4")
     out["resume"] = _run("train.py", f"--workdir={w}", TINY, "--config.train.num_steps=6")
     out["evaluate"] = _run("evaluate.py", f"--workdir={w}", "--checkpoint=best", "--split=val")
+    # Under another padding: its own file, the run's results stay.
+    out["evaluate_other"] = _run(
+        "evaluate.py", f"--workdir={w}", "--checkpoint=best", "--split=val", TINY,
+        "--config.data.max_lanes=2",
+    )  # fmt: skip
     out["predict_csv"] = _run(
         "-m", "hdgt_jax.commands.predict", f"--workdir={w}", "--checkpoint=best",
         "--dataset=synthetic", "--num-scenes=4", f"--out={base / 'pred.csv'}",
@@ -126,12 +131,21 @@ def test_train_then_the_same_command_resumes(runs):
     assert max(r["step"] for r in rows) == 6
 
 
-def test_evaluate_writes_its_results(runs):
+def test_evaluate_writes_its_results_and_another_config_its_own(runs):
     _ok(runs["evaluate"])
-    result = json.loads((runs["workdir"] / "eval" / "val_best.json").read_text())
+    eval_dir = runs["workdir"] / "eval"
+    result = json.loads((eval_dir / "val_best.json").read_text())
     assert result["num_targets"] > 0 and np.isfinite(result["minADE"])
     assert (result["split"], result["checkpoint"]) == ("val", "best")
-    assert (runs["workdir"] / "eval" / "val_best.npz").exists()
+    assert result["config"]["is_the_runs"] and result["config"]["data"]["max_lanes"] == 8
+    assert (eval_dir / "val_best.npz").exists()
+    _ok(runs["evaluate_other"])
+    (other,) = [p for p in eval_dir.iterdir() if p.name.startswith("val_best_config-")
+                and p.suffix == ".json"]  # fmt: skip
+    record = json.loads(other.read_text())["config"]
+    assert not record["is_the_runs"] and record["data"]["max_lanes"] == 2
+    assert other.name == f"val_best_config-{record['hash']}.json"
+    assert json.loads((eval_dir / "val_best.json").read_text()) == result  # untouched
 
 
 def test_predict_writes_csv_with_plots_and_parquet(runs):
