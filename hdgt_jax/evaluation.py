@@ -369,6 +369,10 @@ def evaluate(
       The content of the JSON file.
     """
     workdir = os.path.abspath(workdir)
+    if jax.process_index() == 0:  # foreseeable write failures before the work
+        files.check_writable(os.path.join(workdir, "eval", "x.json"), "evaluation result")
+        if submission:
+            files.check_writable(submission, "--submission")
     if submission and config.data.dataset == "waymo":
         from hdgt_jax.data.datasets import waymo_submission
 

@@ -31,6 +31,22 @@ def refuse_symlink(path: str, what: str = "file") -> None:
         )
 
 
+def check_writable(path: str, what: str = "output") -> None:
+    """ValueError naming ``path`` when it cannot be written: a directory on the way that is
+    not writable (checked before the work, not after it), or a link."""
+    refuse_symlink(path, what)
+    directory = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(directory):  # the nearest existing ancestor gets the new ones
+        directory = os.path.dirname(directory)
+    if not os.path.isdir(directory):
+        raise ValueError(f"{path}: the {what} cannot be written: {directory} is not a directory")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"{path}: the {what} cannot be written: {directory} is not writable (checked "
+            "before the work)"
+        )
+
+
 def _named(error: OSError, path: str) -> OSError:
     if error.filename:  # already names a path
         return error

@@ -214,8 +214,16 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     path = os.path.join(workdir, CONFIG_FILE)
     if not os.path.exists(path):
         raise ValueError(f"{path} does not exist: is {workdir!r} the workdir of a training run?")
-    with open(path) as f:
-        return ml_collections.ConfigDict(json.load(f))
+    try:
+        with open(path) as f:
+            return ml_collections.ConfigDict(json.load(f))
+    except json.JSONDecodeError as e:
+        raise ValueError(
+            f"{path}: not a readable run config ({e.msg} at line {e.lineno} column {e.colno}); "
+            "the file is damaged: restore it, or start the run in a new workdir"
+        ) from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the run config ({e.strerror})") from None
 
 
 def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:

@@ -112,3 +112,25 @@ def test_predict_tables_and_evaluation_results_are_written_whole(tmp_path, monke
                 predict.write_table(str(path), columns, {"run": "r"})
         assert path.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["pred.csv", "pred.parquet"]
+
+
+def test_a_foreseeable_write_failure_is_named_before_the_work(tmp_path):
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match=r"pred.csv: the --out table cannot be written: .*"
+                       r"not_a_dir is not a directory"):  # fmt: skip
+        files.check_writable(str(blocker / "sub" / "pred.csv"), "--out table")
+    files.check_writable(str(tmp_path / "new" / "deeper" / "pred.csv"))  # created on write
+    link = tmp_path / "out.parquet"
+    link.symlink_to(blocker)
+    with pytest.raises(ValueError, match="out.parquet: the --out table is a symbolic link"):
+        files.check_writable(str(link), "--out table")
+
+
+def test_a_damaged_run_config_names_the_file(tmp_path):
+    from hdgt_jax import run_config
+
+    (tmp_path / "config.json").write_text('{"seed": 0, "train": {"batch_size": ')
+    with pytest.raises(ValueError, match=r"config.json: not a readable run config \(Expecting "
+                       r"value at line 1 column 37\); the file is damaged"):  # fmt: skip
+        run_config.load_run_config(str(tmp_path))

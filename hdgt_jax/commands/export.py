@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from hdgt_jax import files
 from hdgt_jax.commands import common
 from hdgt_jax.export import PARAMS_FILE, PROGRAM_FILE, SIGNATURE_FILE, export
 
@@ -35,6 +36,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     from hdgt_jax.predictor import Predictor
 
     with common.one_line_errors(args.verbosity >= 1):
+        files.check_writable(args.out, "--out export directory")
         predictor = Predictor.from_workdir(
             args.workdir, args.checkpoint, batch_size=args.batch_size
         )

@@ -74,6 +74,9 @@ def run(args: Any) -> None:
     ext = os.path.splitext(args.out)[1].lower()
     if ext not in FORMATS:
         raise ValueError(f"--out {args.out!r}: the extension must be one of {FORMATS}")
+    files.check_writable(args.out, "--out table")
+    if args.plot:
+        files.check_writable(os.path.join(args.plot, "x.png"), "--plot directory")
     _check_paths(args)
     predictor = Predictor.from_workdir(args.workdir, args.checkpoint, batch_size=args.batch_size)
     scenes, total = _scenes(args, predictor)
