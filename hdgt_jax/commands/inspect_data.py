@@ -110,10 +110,9 @@ def _file_scenes(args) -> tuple[Iterator[Scene], int, int]:
     if not args.paths:
         raise ValueError(f"--dataset {args.dataset}: give at least one PATH")
     module = registry.dataset_module(args.dataset)
-    kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
-    scenes = itertools.chain.from_iterable(
-        module.scenes_from_path(path, **kwargs) for path in args.paths
-    )
+    options = registry.given_path_options(args)
+    registry.path_kwargs(args.dataset, options)  # a misplaced option fails before any read
+    scenes = registry.scenes_of_paths(args.dataset, args.paths, options)
     return scenes, module.NUM_HISTORY, module.NUM_FUTURE
 
 

@@ -154,11 +154,7 @@ def _scenes(args: Any, predictor) -> tuple[Iterable[Scene], int | None]:
             overrides=overrides,
         )
         return (source[i] for i in range(len(source))), len(source)
-    module = registry.dataset_module(args.dataset)
-    kwargs = registry.path_kwargs(args.dataset, registry.given_path_options(args))
-    scenes = itertools.chain.from_iterable(
-        module.scenes_from_path(path, **kwargs) for path in args.paths
-    )
+    scenes = registry.scenes_of_paths(args.dataset, args.paths, registry.given_path_options(args))
     return itertools.islice(scenes, args.num_scenes), args.num_scenes
 
 

@@ -108,3 +108,24 @@ def test_a_config_file_works_from_any_directory_in_a_plain_shell(tmp_path):
     row = json.loads(done.stdout.splitlines()[0])
     assert row["scene_id"] == "637f20cafde22ff8" and row["num_lanes"] > 0
     assert "padding coverage" in done.stdout
+
+
+def test_a_path_without_scenes_is_said_and_no_scene_at_all_is_an_error(tmp_path, capsys):
+    empty = tmp_path / "empty.tfrecord"
+    empty.write_bytes(b"")
+    inspect_data.main(["--dataset", "waymo", str(empty), *REAL_PATHS["waymo"]])
+    captured = capsys.readouterr()
+    assert f"warning: 0 scenes in {empty} (dataset 'waymo')" in captured.err
+    assert len(captured.out.strip().splitlines()) == 1  # the real scene's line
+    header = tmp_path / "header_only.csv"
+    header.write_text(
+        (FIXTURES / "interaction" / "av2_0a1e6f0a.csv").read_text().splitlines()[0] + "\n"
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        inspect_data.main(
+            ["--dataset", "interaction", str(header),
+             "--map", str(FIXTURES / "interaction" / "av2_0a1e6f0a.osm")]
+        )  # fmt: skip
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert f"0 scenes in {header}" in err and "error: no interaction scene in" in err

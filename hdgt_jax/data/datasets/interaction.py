@@ -261,8 +261,14 @@ def build_agents(t: Tracks, rows: np.ndarray, first_frame: int) -> Agents:
     def flag(column):
         if column not in t.present:
             return None
+        values = t.values[column][rows]
+        bad = np.flatnonzero(~np.isnan(values) & (values != 0) & (values != 1))
+        if len(bad):  # a flag is 0 or 1 (an empty cell reads as 0)
+            raise t.row_error(
+                rows[bad[0]], column, f"expected 0 or 1, got {float(values[bad[0]]):g}"
+            )
         out = np.zeros(n, bool)
-        np.logical_or.at(out, agent, t.values[column][rows] == 1)
+        np.logical_or.at(out, agent, values == 1)
         return out
 
     is_target = flag("track_to_predict")

@@ -229,6 +229,9 @@ def _load_map_cached(path: str, size: int, mtime_ns: int) -> MapData | str:
     import lanelet2
     from lanelet2.projection import UtmProjector
 
+    bad = _bad_coordinate(path)
+    if bad is not None:
+        return bad
     try:
         lmap, errors = lanelet2.io.loadRobust(path, UtmProjector(lanelet2.io.Origin(0.0, 0.0)))
     except RuntimeError as e:
@@ -247,6 +250,33 @@ def _load_map_cached(path: str, size: int, mtime_ns: int) -> MapData | str:
     lanes, crosswalks = _lanes(lmap, rules, dropped, used)
     signs = _signs(lmap, crosswalks, rules.stops, dropped, used)
     return MapData(lanes=lanes, signs=signs, dropped=dropped, used=used)
+
+
+def _bad_coordinate(path: str) -> str | None:
+    """The error of the first node whose ``lat`` / ``lon`` is not a finite number (lanelet2
+    reads such a value as 0: the node would jump to the projection's origin), else None.
+    A file that is not XML is left to lanelet2's own error."""
+    import math
+    import xml.etree.ElementTree as ET
+
+    try:
+        for _, element in ET.iterparse(path):
+            if element.tag == "node":
+                for field in ("lat", "lon"):
+                    value = element.get(field)
+                    try:
+                        ok = value is not None and math.isfinite(float(value))
+                    except ValueError:
+                        ok = False
+                    if not ok:
+                        return (
+                            f"{path}: node {element.get('id')}: field {field!r}: {value!r} is "
+                            "not a number; fix the OSM file"
+                        )
+            element.clear()
+    except ET.ParseError:
+        return None
+    return None
 
 
 def _count(counts: dict[str, int], reason: str, n: int = 1) -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 from hdgt_jax.data.datasets.base import SceneSource
@@ -76,6 +76,27 @@ def path_kwargs(dataset: str, given: Mapping[str, Any]) -> dict[str, Any]:
             raise ValueError(f"--{option} is for --dataset {owner} only")
         out[own[option][0]] = value
     return out
+
+
+def scenes_of_paths(dataset: str, paths: Sequence[str], options: Mapping[str, Any]) -> Iterator:
+    """The scenes of every path (``scenes_from_path`` with the path options), in order. A
+    path without a scene (an empty file, a header-only CSV, a folder without track files) is
+    said on stderr, ``0 scenes in PATH``; ValueError when no path has any."""
+    import sys
+
+    module = dataset_module(dataset)
+    kwargs = path_kwargs(dataset, options)
+    total = 0
+    for path in paths:
+        count = 0
+        for scene in module.scenes_from_path(path, **kwargs):
+            count += 1
+            yield scene
+        if not count:
+            print(f"warning: 0 scenes in {path} (dataset {dataset!r})", file=sys.stderr)
+        total += count
+    if not total:
+        raise ValueError(f"no {dataset} scene in {', '.join(paths)}")
 
 
 def load_scenes(

@@ -561,3 +561,24 @@ def test_write_submission_multi_agent(tmp_path):
             {**rows, "trajectories": rows["trajectories"][:, :, :29]},
             multi_agent=False,
         )
+
+
+def test_a_flag_other_than_0_or_1_names_file_line_and_value(tmp_path):
+    rows = _rows(AV2_CSV)
+    rows[40]["track_to_predict"] = "2"
+    path = _write(tmp_path / "flag.csv", rows)
+    with pytest.raises(
+        ValueError, match=r"flag\.csv: line 42: column 'track_to_predict': expected 0 or 1, got 2"
+    ):
+        list(interaction.scenes_from_path(str(path), map_path=str(AV2_OSM)))
+
+
+def test_a_node_coordinate_that_is_not_a_number_names_file_node_and_value(tmp_path):
+    text = TEST_OSM.read_text()
+    node = re.search(r'<node id="(-?\d+)"[^>]*lon="([^"]+)"', text)
+    damaged = tmp_path / "damaged.osm"
+    damaged.write_text(text.replace(f'lon="{node.group(2)}"', 'lon="abc"', 1))
+    with pytest.raises(
+        ValueError, match=rf"damaged\.osm: node {node.group(1)}: field 'lon': 'abc' is not a number"
+    ):
+        list(interaction.scenes_from_path(str(TEST_CSV), map_path=str(damaged)))
