@@ -260,7 +260,8 @@ class Prediction:
     """Output of the jitted batch inference function.
 
     Attributes:
-      trajectories: float32 [B, A, K, F, 2]  global-frame positions, modes sorted by
+      trajectories: float32 [B, A, K, F, 2]  positions in the scene frame (the dataset's
+                                             global frame minus ``scene_origin``), modes sorted by
                                              probability (most likely first).
       probabilities: float32 [B, A, K]       mode probabilities (softmax), sorted descending.
       target_mask: bool [B, A]               which rows are prediction targets.

@@ -25,6 +25,8 @@ writes into DIR:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -40,7 +42,7 @@ from hdgt_jax.data.cache import records
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.scene import Scene
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: SHA-256 of the program, the parameters and the signature
 PROGRAM_FILE = "predict.jaxexport"
 PARAMS_FILE = "params.npz"
 SIGNATURE_FILE = "signature.json"
@@ -111,14 +113,36 @@ def export(predictor: Any, out_dir: str, *, platforms: Sequence[str] | None = No
             "dataset": predictor.config.data.dataset,
         },
     }
+    program_bytes = bytes(exported.serialize())
+    buffer = io.BytesIO()
+    np.savez(buffer, **params)
+    params_bytes = buffer.getvalue()
+    # Checksums: of the two files, and of the signature itself (its fields, e.g. dt, are
+    # not in the program): ``load`` refuses a damaged file or a hand-edited signature.
+    signature["sha256"] = {
+        "program": _sha256(program_bytes),
+        "params": _sha256(params_bytes),
+        "signature": _signature_sha256(signature),
+    }
     # The directory as a whole: a failing (re-)export leaves a previous export as it was.
     with files.atomic_directory(out_dir) as tmp:
         with open(os.path.join(tmp, PROGRAM_FILE), "wb") as f:
-            f.write(exported.serialize())
-        np.savez(os.path.join(tmp, PARAMS_FILE), **params)
+            f.write(program_bytes)
+        with open(os.path.join(tmp, PARAMS_FILE), "wb") as f:
+            f.write(params_bytes)
         with open(os.path.join(tmp, SIGNATURE_FILE), "w") as f:
             json.dump(signature, f, indent=1)
     return signature
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _signature_sha256(signature: Mapping[str, Any]) -> str:
+    """Of the signature's fields other than the checksums, as canonical JSON."""
+    rest = {k: v for k, v in signature.items() if k != "sha256"}
+    return _sha256(json.dumps(rest, sort_keys=True).encode())
 
 
 def _is_input(name: str) -> bool:
@@ -200,11 +224,19 @@ class ExportedPredictor:
                 f"{path} does not exist: is {directory!r} a directory written by "
                 "python -m hdgt_jax.commands.export?"
             )
-        with open(path) as f:
-            self.signature = sig = json.load(f)
-        if sig.get("format") != FORMAT_VERSION:
+        try:
+            with open(path) as f:
+                self.signature = sig = json.load(f)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: not a readable signature ({e}); export again") from None
+        if not isinstance(sig, dict) or sig.get("format") != FORMAT_VERSION:
+            got = sig.get("format") if isinstance(sig, dict) else None
+            raise ValueError(f"{path}: export format {got} != {FORMAT_VERSION}; export again")
+        sums = sig.get("sha256", {})
+        if sums.get("signature") != _signature_sha256(sig):
             raise ValueError(
-                f"{path}: export format {sig.get('format')} != {FORMAT_VERSION}; export again"
+                f"{path}: the signature was edited or is damaged (its checksum does not match "
+                "its fields); export again"
             )
         platform = jax.export.default_export_platform()
         if platform not in sig["platforms"]:
@@ -213,9 +245,15 @@ class ExportedPredictor:
                 f"{platform!r}: export again with --platforms {','.join(sig['platforms'])},"
                 f"{platform}"
             )
-        with open(os.path.join(directory, sig["files"]["program"]), "rb") as f:
-            exported = jax.export.deserialize(bytearray(f.read()))
-        with np.load(os.path.join(directory, sig["files"]["params"])) as data:
+        program_bytes = _checked_file(directory, sig, "program")
+        try:
+            exported = jax.export.deserialize(bytearray(program_bytes))
+        except Exception as e:  # noqa: BLE001 (jax raises several kinds on bad bytes)
+            raise ValueError(
+                f"{os.path.join(directory, sig['files']['program'])}: not a readable exported "
+                f"program ({type(e).__name__}); export again"
+            ) from None
+        with np.load(io.BytesIO(_checked_file(directory, sig, "params"))) as data:
             self._params = jax.device_put({k: data[k] for k in data.files})
         # Compiled as the library's own programs are (``host_memory.compile_options``).
         self._call = jax.jit(exported.call, compiler_options=host_memory.compile_options())
@@ -273,6 +311,23 @@ class ExportedPredictor:
         if name == "agent_is_target":
             pad[:] = False
         return np.concatenate([value, pad])
+
+
+def _checked_file(directory: str, sig: Mapping[str, Any], kind: str) -> bytes:
+    """The bytes of the export's ``kind`` file ("program" | "params"), checked against the
+    signature's SHA-256; ValueError naming the file."""
+    path = os.path.join(directory, sig["files"][kind])
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the exported {kind} ({e.strerror})") from None
+    if _sha256(data) != sig["sha256"][kind]:
+        raise ValueError(
+            f"{path}: the exported {kind} is damaged (its SHA-256 does not match the "
+            "signature's); export again"
+        )
+    return data
 
 
 def load(directory: str) -> ExportedPredictor:

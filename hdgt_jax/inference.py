@@ -1,4 +1,6 @@
-"""Jitted batch inference: global-frame trajectories and sorted mode probabilities."""
+"""Jitted batch inference: trajectories in each scene's frame (add ``batch.scene_origin`` for
+the dataset's global frame, as ``Predictor`` and the exported program do, once) and sorted
+mode probabilities."""
 
 from __future__ import annotations
 

@@ -335,7 +335,13 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"wrote {directory}: {export_lib.PROGRAM_FILE}" in done.stdout
     sig = json.loads((directory / export_lib.SIGNATURE_FILE).read_text())
-    assert sig == json.loads(json.dumps(export_lib.export(predictor, str(tmp_path / "again"))))
+    again = json.loads(json.dumps(export_lib.export(predictor, str(tmp_path / "again"))))
+    # The same fields and parameters (the program's bytes carry the tracing process's
+    # source locations).
+    assert {k: v for k, v in sig.items() if k != "sha256"} == {
+        k: v for k, v in again.items() if k != "sha256"
+    }
+    assert sig["sha256"]["params"] == again["sha256"]["params"]
     assert sig["jax_version"] == jax.__version__ and sig["batch_size"] == BATCH
     assert (sig["dt"], sig["num_history"], sig["num_future"], sig["num_modes"]) == (0.1, 10, 30, 3)
     assert sig["graph_config"]["max_agents"] == 6 and sig["run"]["step"] == 4
@@ -383,7 +389,7 @@ def test_a_failed_re_export_keeps_the_working_export(predictor, tmp_path, monkey
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(export_lib.np, "savez", full_disk)
+    monkeypatch.setattr(export_lib.json, "dump", full_disk)  # the last file written
     with pytest.raises(OSError, match=f"cannot write {directory}: No space left"):
         export_lib.export(predictor, str(directory))
     monkeypatch.undo()
@@ -396,3 +402,35 @@ def test_a_failed_re_export_keeps_the_working_export(predictor, tmp_path, monkey
     with pytest.raises(ValueError, match=r"mine: not an export directory.*notes.txt"):
         export_lib.export(predictor, str(tmp_path / "mine"))
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+def test_a_tampered_export_is_refused_naming_the_file(predictor, tmp_path):
+    good = tmp_path / "good"
+    export_lib.export(predictor, str(good))
+    assert export_lib.load(str(good)).num_modes == 3
+
+    def copy(name):
+        target = tmp_path / name
+        target.mkdir()
+        for f in os.listdir(good):
+            (target / f).write_bytes((good / f).read_bytes())
+        return target
+
+    edited = copy("edited")
+    sig = json.loads((edited / export_lib.SIGNATURE_FILE).read_text())
+    sig["dt"] = 0.5  # a field the program cannot check
+    (edited / export_lib.SIGNATURE_FILE).write_text(json.dumps(sig))
+    with pytest.raises(ValueError, match=r"edited.*signature.json: the signature was edited"):
+        export_lib.load(str(edited))
+    for kind, name in (("program", export_lib.PROGRAM_FILE), ("params", export_lib.PARAMS_FILE)):
+        damaged = copy(f"damaged_{kind}")
+        data = bytearray((damaged / name).read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (damaged / name).write_bytes(bytes(data))
+        with pytest.raises(ValueError, match=rf"{name}: the exported {kind} is damaged"):
+            export_lib.load(str(damaged))
+    torn = copy("torn")
+    text = (torn / export_lib.SIGNATURE_FILE).read_text()
+    (torn / export_lib.SIGNATURE_FILE).write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=r"torn.*signature.json: not a readable signature"):
+        export_lib.load(str(torn))

@@ -84,6 +84,14 @@ def test_cache_matches_direct_graph_building_and_reports_truncation(cached):
     assert messages == [f"train: built cache {split.directory} (7 scenes); padding truncated {cut}"]
 
 
+def test_the_cache_directory_follows_the_umask(cached):
+    """Not mkdtemp's 0700: a cache shared with other users (NFS) must be readable to them."""
+    split, _, _ = cached
+    umask = os.umask(0)
+    os.umask(umask)
+    assert os.stat(split.directory).st_mode & 0o777 == 0o777 & ~umask
+
+
 def test_second_call_reuses_the_cache_without_building(cached, monkeypatch):
     split, cache_dir, _ = cached
 

@@ -125,6 +125,10 @@ def _build_cache(
     parent = os.path.dirname(os.path.abspath(directory))
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=os.path.basename(directory) + ".tmp-", dir=parent)
+    # mkdtemp makes it 0700; a cache shared with other users (NFS) follows the umask.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
     try:
         if runner == "beam":
             from hdgt_jax.data.cache import beam
