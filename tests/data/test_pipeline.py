@@ -7,7 +7,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
+import subprocess
+import sys
 import threading
+import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -466,3 +471,62 @@ def test_a_shard_that_keeps_failing_is_named(tmp_path):
             log=lambda _: None,
         )
     assert os.listdir(tmp_path / "cache") == []
+
+
+@dataclasses.dataclass(frozen=True)
+class _SlowSource(RandomSource):
+    """Writes its worker's pid to ``pid_file``, then takes a minute per scene."""
+
+    pid_file: str = ""
+
+    def __getitem__(self, index: int):
+        with open(self.pid_file, "w") as f:
+            f.write(str(os.getpid()))
+        time.sleep(60)
+        return super().__getitem__(index)
+
+
+_KILLED_BUILD = """
+import sys
+from hdgt_jax.data.cache import build
+from tests.data.test_pipeline import GRAPH, _SlowSource
+build.preprocess(_SlowSource(2, pid_file=sys.argv[2]), GRAPH, sys.argv[1], split="train",
+                 shard_size=1, num_workers=1, progress=False)
+"""
+
+
+def test_a_killed_build_takes_its_workers_along_and_the_next_one_cleans_up(tmp_path):
+    """``kill -9`` of a build: its pool worker ends too (it would block forever), and the
+    next build of the same cache removes the dead build's temporary directory, saying so."""
+    cache_dir, pid_file = tmp_path / "cache", tmp_path / "worker.pid"
+    child = subprocess.Popen(
+        [sys.executable, "-c", _KILLED_BUILD, str(cache_dir), str(pid_file)],
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    deadline = time.monotonic() + 120
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and child.poll() is None, "the worker never started"
+        time.sleep(0.2)
+    worker = int(pid_file.read_text())
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    deadline = time.monotonic() + 20
+    while _running(worker):
+        assert time.monotonic() < deadline, f"worker {worker} outlived its killed parent"
+        time.sleep(0.2)
+    (stale,) = [p for p in cache_dir.iterdir() if p.name.endswith(".owner")]
+    messages = []
+    cache_build.preprocess(
+        RandomSource(2), GRAPH, str(cache_dir), split="train", log=messages.append,
+        progress=False,
+    )  # fmt: skip
+    assert sorted(p.name for p in cache_dir.iterdir() if ".tmp-" in p.name) == []
+    assert any(m.startswith(f"removed {str(stale)[: -len('.owner')]}") for m in messages)
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False

@@ -4,8 +4,10 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 import shutil
+import socket
 import tempfile
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
@@ -124,11 +126,15 @@ def _build_cache(
     tasks = plan_shards(len(source), shard_size)
     parent = os.path.dirname(os.path.abspath(directory))
     os.makedirs(parent, exist_ok=True)
+    _remove_stale_builds(directory, log)
     tmp = tempfile.mkdtemp(prefix=os.path.basename(directory) + ".tmp-", dir=parent)
     # mkdtemp makes it 0700; a cache shared with other users (NFS) follows the umask.
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)
+    owner = tmp + OWNER_SUFFIX  # who builds it: a later run removes it if that process died
+    with open(owner, "w") as f:
+        json.dump({"pid": os.getpid(), "host": socket.gethostname()}, f)
     try:
         if runner == "beam":
             from hdgt_jax.data.cache import beam
@@ -159,3 +165,43 @@ def _build_cache(
     finally:
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
+        if os.path.exists(owner):
+            os.remove(owner)
+
+
+OWNER_SUFFIX = ".owner"
+
+
+def _remove_stale_builds(directory: str, log: Callable[[str], None]) -> None:
+    """Removes the temporary directories of builds of ``directory`` whose process ended
+    without finishing (killed: no ``finally`` ran), as their owner files tell, on this host."""
+    parent = os.path.dirname(os.path.abspath(directory))
+    prefix = os.path.basename(directory) + ".tmp-"
+    host = socket.gethostname()
+    for name in os.listdir(parent):
+        if not (name.startswith(prefix) and name.endswith(OWNER_SUFFIX)):
+            continue
+        owner = os.path.join(parent, name)
+        try:
+            with open(owner) as f:
+                who = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if who.get("host") != host or _alive(int(who.get("pid", -1))):
+            continue
+        tmp = owner[: -len(OWNER_SUFFIX)]
+        shutil.rmtree(tmp, ignore_errors=True)
+        os.remove(owner)
+        log(f"removed {tmp}: a build of this cache by process {who['pid']} ended unfinished")
+
+
+def _alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True

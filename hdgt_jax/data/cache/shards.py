@@ -240,7 +240,28 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(source: SceneSource, graph_cfg: GraphConfig, directory: str, strict: bool):
+    _die_with_parent()
     _WORKER.update(source=source, graph_cfg=graph_cfg, directory=directory, strict=strict)
+
+
+def _die_with_parent() -> None:
+    """A pool worker ends when its parent does, however the parent ended (``kill -9``
+    included): Linux's parent-death signal; elsewhere nothing."""
+    import ctypes
+    import signal
+    import sys
+
+    spawner = multiprocessing.parent_process()
+    if not sys.platform.startswith("linux") or spawner is None:
+        return
+    parent = spawner.pid
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
 
 
 def _build_shard_in_worker(task: ShardTask) -> dict[str, Any]:
