@@ -388,10 +388,12 @@ class _Loop:
         if not self.chief:
             return
         os.makedirs(os.path.join(self.workdir, "plots"), exist_ok=True)
+        names = viz.UniqueNames()  # two scene ids never write one file
         for i in range(num):
             scene = jax.tree.map(lambda x, i=i: x[i], host)
             scene_id = self.val_split.scene_ids[i]
-            path = os.path.join(self.workdir, "plots", f"pred_{step}_{viz.file_name(scene_id)}.png")
+            stem = names.stem(scene_id)[0]
+            path = os.path.join(self.workdir, "plots", f"pred_{step}_{stem}.png")
             viz.save_graph_plot(
                 path,
                 scene,

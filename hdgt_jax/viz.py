@@ -94,5 +94,25 @@ def save_graph_plot(path, graph: SceneGraph, **kwargs) -> None:
 
 
 def file_name(name: str) -> str:
-    """``name`` (e.g. a scene id) with every character a file name should not hold as "_"."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+    """``name`` (e.g. a scene id) with every character a file name should not hold as "_",
+    and no leading dot (``..`` is no directory, ``.x`` no hidden file)."""
+    out = re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+    return re.sub(r"^\.+", lambda m: "_" * len(m.group(0)), out) or "_"
+
+
+class UniqueNames:
+    """File stems for scene ids, distinct within one output directory: ``file_name(id)``,
+    then ``-2``, ``-3``, ... where two ids give the same stem (``x/y`` and ``x_y``, or one id
+    twice). ``stem(id)`` returns the stem and whether it had to be changed."""
+
+    def __init__(self):
+        self._used: set[str] = set()
+
+    def stem(self, name: str) -> tuple[str, bool]:
+        base = file_name(name)
+        stem, k = base, 1
+        while stem.lower() in self._used:  # also distinct on case-insensitive file systems
+            k += 1
+            stem = f"{base}-{k}"
+        self._used.add(stem.lower())
+        return stem, stem != base

@@ -28,7 +28,6 @@ import dataclasses
 import itertools
 import json
 import os
-import re
 import sys
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -193,17 +192,15 @@ def format_coverage(table: dict[str, dict[str, int]]) -> str:
 
 
 def _plot(target: str, built) -> None:
-    from hdgt_jax.viz import save_graph_plot
+    from hdgt_jax.viz import UniqueNames, save_graph_plot
 
     if target.endswith(".png"):
         built = built[:1]
         paths = [target]
     else:
         os.makedirs(target, exist_ok=True)
-        paths = [
-            os.path.join(target, re.sub(r"[^A-Za-z0-9_.-]+", "_", s.scene_id) + ".png")
-            for s, _ in built
-        ]
+        names = UniqueNames()  # two scene ids never write one file
+        paths = [os.path.join(target, names.stem(s.scene_id)[0] + ".png") for s, _ in built]
     for (scene, graph), path in zip(built, paths, strict=True):
         save_graph_plot(path, graph, title=scene.scene_id)
         print(f"wrote {path}", file=sys.stderr)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from hdgt_jax import files
+from hdgt_jax import files, viz
 from hdgt_jax.commands import common
 from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.datasets import synthetic as synthetic_dataset
@@ -83,15 +83,27 @@ def run(args: Any) -> None:
     if args.plot:
         os.makedirs(args.plot, exist_ok=True)
     columns: list[dict[str, np.ndarray]] = []
-    num_scenes, truncated = 0, []
+    num_scenes, truncated, seen = 0, [], {}
+    names = viz.UniqueNames()
     stream = predictor.predict_with_graphs(_progress(scenes, total, args.quiet))
     for prediction, graph in stream:
         num_scenes += 1
+        sid = prediction.scene_id
+        if sid in seen:
+            print(
+                f"warning: scene id {sid!r} again (scenes {seen[sid]} and {num_scenes}): its "
+                "rows share the id",
+                file=sys.stderr,
+            )
+        seen.setdefault(sid, num_scenes)
         columns.append(prediction_rows(prediction))
         if prediction.truncated:
             truncated.append(prediction.scene_id)
         if args.plot and graph is not None:
-            save_plot(args.plot, prediction, graph)
+            stem, changed = names.stem(sid)
+            path = save_plot(args.plot, prediction, graph, stem=stem)
+            if changed:
+                print(f"plot of scene {sid!r} written as {path}", file=sys.stderr)
     table = _concat(columns, predictor.num_future)
     metadata = {
         "dt": predictor.dt,
@@ -225,14 +237,12 @@ def write_table(path: str, columns: dict[str, np.ndarray], metadata: dict) -> No
             pcsv.write_csv(table, f, pcsv.WriteOptions(quoting_style="needed"))
 
 
-def save_plot(directory: str, prediction, graph) -> str:
-    """``directory/<scene id>.png``: map, histories, the K modes of every target (shaded
-    and labelled by probability). Returns the path."""
+def save_plot(directory: str, prediction, graph, stem: str | None = None) -> str:
+    """``directory/<stem>.png`` (default stem: the scene id as a file name): map, histories,
+    the K modes of every target (shaded and labelled by probability). Returns the path."""
     import matplotlib.pyplot as plt
 
-    from hdgt_jax import viz
-
-    path = os.path.join(directory, viz.file_name(prediction.scene_id) + ".png")
+    path = os.path.join(directory, (stem or viz.file_name(prediction.scene_id)) + ".png")
     slots = np.flatnonzero(graph.agent_is_target)
     a = graph.agent_mask.shape[0]
     origin = np.asarray(graph.scene_origin, np.float64)

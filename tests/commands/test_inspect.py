@@ -129,3 +129,14 @@ def test_a_path_without_scenes_is_said_and_no_scene_at_all_is_an_error(tmp_path,
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert f"0 scenes in {header}" in err and "error: no interaction scene in" in err
+
+
+def test_plot_file_names_never_collide_and_never_leave_the_directory():
+    from hdgt_jax.viz import UniqueNames, file_name
+
+    names = UniqueNames()
+    assert names.stem("x/y") == ("x_y", False)
+    assert names.stem("x_y") == ("x_y-2", True)  # the same file name: another one
+    assert names.stem("x/y") == ("x_y-3", True)  # one id twice
+    assert names.stem("X_Y") == ("X_Y-4", True)  # case-insensitive file systems
+    assert file_name("..") == "__" and file_name(".hidden") == "_hidden" and file_name("") == "_"
