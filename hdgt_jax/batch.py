@@ -69,7 +69,9 @@ class SceneGraph:
       agent_ref: float32 [A, 3]       reference pose (x, y, th) in the scene frame: the
                                       position at the current step (extrapolated at constant
                                       velocity if unobserved there), last observed heading.
-      agent_id: int32 [A]             dataset track id; -1 for padding.
+      agent_id: int64 [A]             dataset track id (exact: ids beyond int32 occur, e.g.
+                                      AV2's); -1 for padding. Host only: on a device it is
+                                      int32 and unused (bookkeeping, not a model input).
     Lanes (centerline pieces after splitting):
       lane_points: float32 [L, P, 2]  resampled centerline in the lane frame.
       lane_type: int32 [L]            ``LaneType``.
@@ -197,7 +199,6 @@ class SceneGraph:
         chex.assert_type(
             [
                 self.agent_type,
-                self.agent_id,
                 self.lane_type,
                 self.lane_light,
                 self.lane_boundary,
@@ -219,6 +220,8 @@ class SceneGraph:
             ],
             jnp.bool_,
         )
+        if np.dtype(self.agent_id.dtype) not in (np.int64, np.int32):  # int32: a device copy
+            raise AssertionError(f"agent_id is {self.agent_id.dtype}, expected int64")
         chex.assert_shape(self.scene_index, b)
         chex.assert_shape(self.scene_origin, (*b, 2))
         sizes = {"agent": a, "lane": n_lane, "sign": n_sign}

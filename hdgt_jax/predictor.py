@@ -236,7 +236,7 @@ class Predictor:
             targets = np.asarray(scene.agents.is_target)
             ids = np.asarray(scene.agents.ids, np.int64)[targets]
             # Targets are never dropped and keep their order: slot i is the i-th target.
-            assert np.array_equal(graph.agent_id[slots], ids.astype(np.int32)), scene.scene_id
+            assert np.array_equal(graph.agent_id[slots], ids), scene.scene_id
             yield (
                 ScenePrediction(
                     scene_id=str(scene.scene_id),

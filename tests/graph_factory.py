@@ -286,7 +286,7 @@ def to_graph(scene: GlobalScene, scene_index: int = 0) -> SceneGraph:
         # Benchmark-metric labels only (not a model input): velocity from the future positions.
         agent_future_state=f32(_future_state(future, scene.agent_future_mask)),
         agent_ref=f32(r["agent"]),
-        agent_id=i32(np.where(scene.agent_mask, np.arange(a), -1)),
+        agent_id=np.where(scene.agent_mask, np.arange(a), -1).astype(np.int64),
         lane_points=f32(geometry.to_local(scene.lane_points, r["lane"][:, None])),
         lane_type=i32(scene.lane_type),
         lane_light=i32(scene.lane_light),

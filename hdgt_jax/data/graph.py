@@ -616,7 +616,7 @@ def _assemble(
         agent_future_mask=_pad(agents["future_mask"], a, bool),
         agent_future_state=_pad(agents["future_state"], a, f32),
         agent_ref=_pad(agents["ref"], a, f32),
-        agent_id=_pad(agents["id"], a, np.int32, fill=-1),
+        agent_id=_pad(agents["id"], a, np.int64, fill=-1),
         lane_points=_pad(lanes["points"], l_, f32),
         lane_type=_pad(lanes["type"], l_, np.int32),
         lane_light=_pad(lanes["light"], l_, np.int32),

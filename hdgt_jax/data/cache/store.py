@@ -29,7 +29,8 @@ if TYPE_CHECKING:
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
 # read as new ones. 8: lanes carry boundary types, speed limit and intersection flag; left /
 # right lane edges stay inside the stretch the map states; topology completed both ways.
-CACHE_FORMAT_VERSION = 8
+# 9: agent_id is int64 (track ids beyond int32 stay exact).
+CACHE_FORMAT_VERSION = 9
 MANIFEST = "manifest.json"
 
 

@@ -655,3 +655,18 @@ def test_scored_tracks_missing_at_the_current_step_are_counted(tmp_path, scene):
     assert scene.meta["dropped_targets"] == {"scored_not_observed_at_current_step": 0}
     assert changed.meta["dropped_targets"] == {"scored_not_observed_at_current_step": 1}
     assert changed.agents.is_target.sum() == 1  # the focal track alone
+
+
+def test_track_ids_beyond_int32_stay_exact_in_the_graph(tmp_path):
+    table = pq.read_table(PARQUET)
+    rows = table.to_pydict()
+    big = "5000000000"  # wraps to 705032704 as int32
+    rows["track_id"] = [big if t == str(FOCAL_ID) else t for t in rows["track_id"]]
+    rows["focal_track_id"] = [big] * len(rows["track_id"])
+    directory = _copy_scenario(tmp_path / SID, pa.Table.from_pydict(rows, schema=table.schema))
+    scene = av2.read_scenario_dir(str(directory))
+    assert scene.meta["focal_track_id"] == 5_000_000_000
+    g = build_graph(scene, CFG)
+    g.validate()
+    assert g.agent_id.dtype == np.int64
+    assert 5_000_000_000 in set(np.asarray(g.agent_id)[np.asarray(g.agent_is_target)].tolist())
