@@ -11,6 +11,11 @@ Waymo: ``--submission OUT.tar.gz`` writes the challenge's ``MotionChallengeSubmi
 shards, whose header comes from the ``--submission-*`` flags (``--submission-account`` and
 ``--submission-method`` are required), and next to it ``OUT_report.json`` (for
 ``OUT.tar.gz``): the scenarios and tracks it lacks.
+
+Every target of every scene of the split is evaluated, whatever ``data.max_targets``. A scene
+that could not be built (a damaged record, more targets than ``data.max_agents``) is named and
+listed in the JSON's ``scenes_not_built``; ``--submission`` then refuses to write an incomplete
+file unless ``--submission-allow-missing`` (a report next to it names what it lacks).
 """
 
 from absl import app, flags
@@ -66,6 +71,12 @@ _SUBMISSION_HEADER = {
         "Waymo: the public models used, if any (comma-separated or repeated).",
     ),
 }
+_ALLOW_MISSING = flags.DEFINE_bool(
+    "submission-allow-missing",
+    False,
+    "Write the submission even when scenes of the split could not be built (they are named, "
+    "and listed in a report next to it); by default such a submission is refused.",
+)
 _BASELINE = flags.DEFINE_enum(
     "baseline",
     "",
@@ -99,6 +110,7 @@ def main(argv):
             submission=_SUBMISSION.value,
             baseline=_BASELINE.value,
             submission_header={k: f.value for k, f in _SUBMISSION_HEADER.items()},
+            allow_incomplete_submission=_ALLOW_MISSING.value,
         )
 
 

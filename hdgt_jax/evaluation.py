@@ -346,8 +346,15 @@ def evaluate(
     progress: bool = True,
     baseline: str = "",
     submission_header: Mapping[str, Any] | None = None,
+    allow_incomplete_submission: bool = False,
 ) -> dict[str, Any]:
     """Evaluates a checkpoint of the run in ``workdir`` on ``split``, or a baseline.
+
+    Every target of every scene of the split is evaluated (the split's graphs have no bound
+    on targets per scene, ``run_config.BOUNDED_SPLIT``). Scenes that could not be built (a
+    damaged record, more targets than agent slots) are named on stderr and in the JSON's
+    ``scenes_not_built``; a ``submission`` is then refused, naming them, unless
+    ``allow_incomplete_submission`` (then a report next to it lists them).
 
     Prints a metrics table (overall and per agent type) and, for a real dataset, its own
     benchmark metrics (``hdgt_jax.leaderboard``); writes
@@ -396,11 +403,12 @@ def evaluate(
         )
         restore.resolve(checkpoint)  # before the data are read
     source, cached = run_config.load_split(config, workdir, split, progress=progress)
+    not_built = _not_built(cached, split, submission, allow_incomplete_submission)
     mesh = sharding.make_mesh()
     if restore is None:
         model, params, step, num_modes = ConstantVelocity(dt=float(source.dt)), {}, None, 1
     else:
-        model = run_config.run_model(config, source.num_future)
+        model = run_config.eval_model(config, source.num_future)  # every target of a scene
         sample = cached.batch(np.arange(min(len(cached), config.train.batch_size)))
         state, step = run_config.restore_state(restore, config, model, sample, mesh, checkpoint)
         restore.close()
@@ -445,13 +453,18 @@ def evaluate(
         "step": None if step is None else int(step),
         "selection": dict(GENERIC_SELECTION),
         "config": config_record(config, workdir),
+        # Scenes of the split that could not be built: not in any metric above.
+        "scenes_not_built": not_built,
     }
     if baseline:
         out["baseline"] = baseline
     if bench:
         out["benchmark"] = {
             "dataset": config.data.dataset,
-            "metrics": _floats(bench.finalize(bench_acc)),
+            "metrics": {
+                **_floats(bench.finalize(bench_acc)),
+                "num_scenes_not_built": len(not_built),
+            },
             "selection": dict(bench.SELECTION),
         }
     if jax.process_index() == 0:
@@ -489,7 +502,47 @@ def evaluate(
                 source=source,
             ):
                 print(f"wrote submission {path}")
+            if not_built and config.data.dataset != "waymo":  # Waymo's report has them
+                path = _missing_report(submission, not_built)
+                print(f"wrote {path}: the {len(not_built)} scene(s) the submission lacks")
     return out
+
+
+def _not_built(
+    cached: cache_store.CachedSplit, split: str, submission: str, allow_incomplete: bool
+) -> list[dict[str, Any]]:
+    """The scenes of the split that could not be built (``CachedSplit.failed``), said on
+    stderr; with ``submission`` a ValueError naming them, unless ``allow_incomplete``."""
+    import sys
+
+    failed = [{"index": int(f["index"]), "error": str(f["error"])} for f in cached.failed]
+    if not failed:
+        return failed
+    total = len(cached) + len(failed)
+    listing = "; ".join(f"scene {f['index']}: {f['error']}" for f in failed[:5])
+    listing += " ..." if len(failed) > 5 else ""
+    if submission and not allow_incomplete:
+        raise ValueError(
+            f"--submission: {len(failed)} of the {total} {split} scenes could not be built, and "
+            f"a submission without them is incomplete: {listing}. Repair the data or widen the "
+            "padding (e.g. --config.data.max_agents), or pass --submission-allow-missing to "
+            "write it anyway with a report of what it lacks"
+        )
+    print(
+        f"warning: {len(failed)} of the {total} {split} scenes could not be built and are in "
+        f"no metric (JSON 'scenes_not_built'): {listing}",
+        file=sys.stderr,
+    )
+    return failed
+
+
+def _missing_report(submission: str, not_built: Sequence[Mapping[str, Any]]) -> str:
+    """``<submission>_report.json`` (without the submission's extension): the scenes the
+    submission lacks."""
+    path = os.path.splitext(submission.rstrip(os.sep))[0] + "_report.json"
+    with files.atomic_file(path) as f:
+        json.dump({"missing_scenes": list(not_built)}, f, indent=2)
+    return path
 
 
 def _floats(tree: Any) -> Any:

@@ -12,6 +12,7 @@ device.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 from collections.abc import Iterable, Iterator, Mapping
@@ -106,8 +107,16 @@ class Predictor:
     ):
         self.config = config
         self.dt, self.num_history, self.num_future = run_steps(config)
-        self.graph_config = run_config.graph_config(config.data, self.num_history, self.num_future)
-        self.model = run_config.run_model(config, self.num_future)
+        # Every target of a scene: no bound on targets per graph (``run_config.BOUNDED_SPLIT``),
+        # and a scene with more targets than agent slots is cut into parts (``target_parts``).
+        self.graph_config = run_config.graph_config(
+            config.data, self.num_history, self.num_future, split="predict"
+        )
+        self.model = run_config.eval_model(config, self.num_future)
+        bound = int(config.data.get("max_targets", 0))
+        self.targets_per_part = min(
+            bound or self.graph_config.max_agents // 2 or 1, self.graph_config.max_agents
+        )
         self.num_modes = int(config.model.num_modes)
         self.batch_size = int(batch_size or config.train.eval_batch_size)
         if self.batch_size < 1:
@@ -146,11 +155,31 @@ class Predictor:
     def build_graph(self, scene: Scene, scene_index: int = 0) -> SceneGraph | None:
         """The scene's padded graph with the run's graph config; None for a scene without
         targets. Raises ValueError naming the scene when its steps or dt differ from the
-        run's, or when it is invalid (``Scene.validate``)."""
+        run's, when it is invalid (``Scene.validate``), or when its targets do not fit one
+        graph (``build_graphs`` cuts such a scene into parts)."""
+        graphs = self.build_graphs(scene, scene_index)
+        if len(graphs) > 1:
+            raise ValueError(
+                f"scene {scene.scene_id!r}: {int(np.sum(scene.agents.is_target))} targets do "
+                f"not fit one graph of max_agents={self.graph_config.max_agents}; "
+                "build_graphs gives its parts"
+            )
+        return graphs[0] if graphs else None
+
+    def build_graphs(self, scene: Scene, scene_index: int = 0) -> list[SceneGraph]:
+        """The scene's padded graphs: one, or with more targets than the padding's agent slots
+        one per part of ``targets_per_part`` targets (``target_parts``); [] for a scene
+        without targets. Raises ValueError as ``build_graph``."""
         self.check_scene(scene)
         if not np.asarray(scene.agents.is_target).any():
-            return None
-        return graph_lib.build_graph(scene, self.graph_config, scene_index=scene_index)
+            return []
+        parts = [scene]
+        if int(np.sum(scene.agents.is_target)) > self.graph_config.max_agents:
+            parts = target_parts(scene, self.targets_per_part)
+        return [
+            graph_lib.build_graph(part, self.graph_config, scene_index=scene_index)
+            for part in parts
+        ]
 
     def check_scene(self, scene: Scene) -> None:
         """Raises ValueError when the scene's history / future lengths or dt are not the run's."""
@@ -192,20 +221,30 @@ class Predictor:
             disable=not progress,
             total=_length(scenes),
         )
-        chunk: list[tuple[Scene, SceneGraph | None]] = []
-        pending = None  # the previous chunk and its (asynchronously running) prediction
+        # Scenes with their graphs (a scene cut into parts has several) wait until every one
+        # of their graphs has run; a batch holds ``batch_size`` graphs of one or more scenes.
+        waiting: collections.deque[tuple[Scene, list[SceneGraph]]] = collections.deque()
+        graphs: list[SceneGraph] = []  # not yet dispatched
+        outputs: collections.deque = collections.deque()  # (host batch, row) per graph run
+        pending = None  # the last dispatched batch, not yet read back
         for scene in bar:
-            chunk.append((scene, self.build_graph(scene)))
-            if sum(g is not None for _, g in chunk) == self.batch_size:
+            parts = self.build_graphs(scene)
+            waiting.append((scene, parts))
+            graphs += parts
+            while len(graphs) >= self.batch_size:
                 # Dispatch first: the device runs this batch while the last one is read back.
-                dispatched = chunk, self._dispatch(chunk)
+                dispatched = self._dispatch(graphs[: self.batch_size]), self.batch_size
+                graphs = graphs[self.batch_size :]
                 if pending is not None:
-                    yield from self._unpack(*pending)
-                pending, chunk = dispatched, []
-        last = (chunk, self._dispatch(chunk)) if chunk else None
+                    outputs.extend(_read_back(*pending))
+                pending = dispatched
+                yield from self._answer(waiting, outputs)
+        last = (self._dispatch(graphs), len(graphs)) if graphs else None
         for item in (pending, last):
             if item is not None:
-                yield from self._unpack(*item)
+                outputs.extend(_read_back(*item))
+        yield from self._answer(waiting, outputs)
+        assert not waiting and not outputs
 
     def example_batch(self) -> Batch:
         """A batch of ``batch_size`` placeholder scenes without targets: the shapes and dtypes
@@ -216,42 +255,56 @@ class Predictor:
 
     # ------------------------------------------------------------------------------------
 
-    def _dispatch(self, chunk: list[tuple[Scene, SceneGraph | None]]) -> Prediction | None:
-        graphs = [g for _, g in chunk if g is not None]
-        if not graphs:
-            return None
-        graphs += [_as_padding(graphs[0])] * (self.batch_size - len(graphs))
+    def _dispatch(self, graphs: list[SceneGraph]) -> Prediction:
+        graphs = graphs + [_as_padding(graphs[0])] * (self.batch_size - len(graphs))
         return self.predict_fn(self.params, collate(graphs))  # runs asynchronously
 
-    def _unpack(
-        self, chunk: list[tuple[Scene, SceneGraph | None]], pred: Prediction | None
+    def _answer(
+        self, waiting: collections.deque, outputs: collections.deque
     ) -> Iterator[tuple[ScenePrediction, SceneGraph | None]]:
-        host = jax.device_get(pred)
-        row = 0
-        for scene, graph in chunk:
-            if graph is None:
+        """Answers the leading waiting scenes whose graphs have all been read back
+        (``outputs`` holds one (host batch, row) per graph, in the order of ``waiting``)."""
+        while waiting and len(outputs) >= len(waiting[0][1]):
+            scene, parts = waiting.popleft()
+            if not parts:
                 yield self._empty(scene), None
                 continue
+            rows = [outputs.popleft() for _ in parts]
+            yield self._scene_prediction(scene, parts, rows), parts[0]
+
+    def _scene_prediction(
+        self,
+        scene: Scene,
+        parts: list[SceneGraph],
+        rows: list[tuple[Prediction, int]],
+    ) -> ScenePrediction:
+        """The prediction of a scene from its graphs (graph i: row ``rows[i][1]`` of the host
+        batch ``rows[i][0]``), in the scene's target order."""
+        targets = np.asarray(scene.agents.is_target)
+        ids = np.asarray(scene.agents.ids, np.int64)[targets]
+        trajectories, probabilities, truncation = [], [], {}
+        for graph, (pred, row) in zip(parts, rows, strict=True):
             slots = np.flatnonzero(graph.agent_is_target)
-            targets = np.asarray(scene.agents.is_target)
-            ids = np.asarray(scene.agents.ids, np.int64)[targets]
-            # Targets are never dropped and keep their order: slot i is the i-th target.
-            assert np.array_equal(graph.agent_id[slots], ids), scene.scene_id
-            yield (
-                ScenePrediction(
-                    scene_id=str(scene.scene_id),
-                    agent_ids=ids,
-                    agent_types=np.asarray(scene.agents.types, np.int32)[targets],
-                    # The program predicts in the scene frame; its origin is added here.
-                    trajectories=np.asarray(host.trajectories[row, slots], np.float64)
-                    + np.asarray(graph.scene_origin, np.float64),
-                    probabilities=np.asarray(host.probabilities[row, slots], np.float32),
-                    timestamps=self.timestamps,
-                    truncation={k: int(v) for k, v in graph.num_truncated.items()},
-                ),
-                graph,
+            # The program predicts in the scene frame; its origin is added here.
+            trajectories.append(
+                np.asarray(pred.trajectories[row, slots], np.float64)
+                + np.asarray(graph.scene_origin, np.float64)
             )
-            row += 1
+            probabilities.append(np.asarray(pred.probabilities[row, slots], np.float32))
+            for k, v in graph.num_truncated.items():
+                truncation[k] = max(truncation.get(k, 0), int(v))
+        got = np.concatenate([g.agent_id[g.agent_is_target] for g in parts])
+        # Targets are never dropped and keep their order: part by part, slot i is its i-th.
+        assert np.array_equal(got, ids), scene.scene_id
+        return ScenePrediction(
+            scene_id=str(scene.scene_id),
+            agent_ids=ids,
+            agent_types=np.asarray(scene.agents.types, np.int32)[targets],
+            trajectories=np.concatenate(trajectories),
+            probabilities=np.concatenate(probabilities),
+            timestamps=self.timestamps,
+            truncation=truncation,
+        )
 
     def _empty(self, scene: Scene) -> ScenePrediction:
         k, f = self.num_modes, self.num_future
@@ -300,6 +353,20 @@ def placeholder_scene(dt: float, num_history: int, num_future: int) -> Scene:
     return Scene(scene_id="placeholder", dt=dt, current_step=num_history - 1, agents=agents)
 
 
+def target_parts(scene: Scene, size: int) -> list[Scene]:
+    """Copies of ``scene`` that each mark ``size`` of its targets (the last part the rest),
+    in target order: together they mark every target once. Everything else is shared."""
+    targets = np.flatnonzero(np.asarray(scene.agents.is_target))
+    parts = []
+    for start in range(0, len(targets), max(int(size), 1)):
+        mask = np.zeros_like(np.asarray(scene.agents.is_target, bool))
+        mask[targets[start : start + size]] = True
+        parts.append(
+            dataclasses.replace(scene, agents=dataclasses.replace(scene.agents, is_target=mask))
+        )
+    return parts
+
+
 def _as_padding(graph: SceneGraph) -> SceneGraph:
     """A copy of ``graph`` that fills a batch slot: no targets, no labels (its rows are never
     read back), scene index -1."""
@@ -308,6 +375,12 @@ def _as_padding(graph: SceneGraph) -> SceneGraph:
         agent_future_mask=np.zeros_like(graph.agent_future_mask),
         scene_index=np.int32(-1),
     )
+
+
+def _read_back(pred: Prediction, num_graphs: int) -> list[tuple[Prediction, int]]:
+    """(host batch, row) for the first ``num_graphs`` rows of a dispatched batch."""
+    host = jax.device_get(pred)
+    return [(host, row) for row in range(num_graphs)]
 
 
 def _restore_params(predictor: Predictor, directory: str, checkpoint: str | int) -> tuple[Any, int]:

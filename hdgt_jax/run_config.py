@@ -9,6 +9,7 @@ it takes plain arguments.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from collections.abc import Mapping
@@ -56,6 +57,8 @@ RESUMABLE_FIELDS = (
     "train.debug_nan_at_step",
 )
 CONFIG_FILE = "config.json"
+# The run's validation set (``validation_record``), checked when the run resumes.
+VALIDATION_FILE = "validation.json"
 BEST_METRIC = "minFDE"  # the validation metric that ranks the "best" checkpoint
 # ``model.matmul_dtype`` that picks the faster of float32 and bfloat16 for this machine.
 AUTO_MATMUL_DTYPE = "auto"
@@ -79,8 +82,20 @@ def setup_process(distributed: bool, verbosity_flag_present: bool) -> None:
         jax.distributed.initialize()
 
 
-def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: int) -> GraphConfig:
-    """The ``GraphConfig`` of the config's data section (steps come from the dataset)."""
+# The split whose graphs keep the bound on targets per scene (``data.max_targets``): it bounds
+# the training step's compute. Every other split (val, test) and the scenes given to a
+# ``Predictor`` are built without it, so that every target of a scene is evaluated, submitted
+# and predicted whatever the bound; the model then runs at every agent row (``eval_model``),
+# with the same parameters and the same outputs at the target rows.
+BOUNDED_SPLIT = "train"
+
+
+def graph_config(
+    data: ml_collections.ConfigDict, num_history: int, num_future: int, split: str = "train"
+) -> GraphConfig:
+    """The ``GraphConfig`` of the config's data section (steps come from the dataset) for
+    ``split``: only ``BOUNDED_SPLIT`` keeps ``data.max_targets``; other splits have no bound
+    on targets per scene (``max_targets=0``)."""
     buffers = {int(AgentType[name.upper()]): float(v) for name, v in data.radius_buffer_m.items()}
     return GraphConfig(
         max_agents=data.max_agents,
@@ -95,7 +110,7 @@ def graph_config(data: ml_collections.ConfigDict, num_history: int, num_future: 
         radius_buffer_m=buffers,
         # A run saved before the switch existed built semantic edges.
         semantic_edges=data.get("semantic_edges", True),
-        max_targets=data.get("max_targets", 0),
+        max_targets=data.get("max_targets", 0) if split == BOUNDED_SPLIT else 0,
     )
 
 
@@ -149,9 +164,16 @@ def make_model(
 
 
 def run_model(config: ml_collections.ConfigDict, num_future: int) -> nn.Module:
-    """The run's model: its model section, with the data section's bound on targets per
-    scene (``data.max_targets``; configs saved before the field have none)."""
+    """The run's training model: its model section, with the data section's bound on targets
+    per scene (``data.max_targets``; configs saved before the field have none)."""
     return make_model(config.model, num_future, config.data.get("max_targets", 0))
+
+
+def eval_model(config: ml_collections.ConfigDict, num_future: int) -> nn.Module:
+    """The run's model for graphs of any number of targets (evaluation, prediction, export):
+    ``run_model`` without the bound on targets per scene (``BOUNDED_SPLIT``). Same
+    parameters; at the target rows the same outputs."""
+    return make_model(config.model, num_future, 0)
 
 
 def cache_dir(config: ml_collections.ConfigDict, workdir: str) -> str:
@@ -189,7 +211,7 @@ def load_split(
     (``runner``, ``beam_args``, ``log``) go to ``cache.build.preprocess``.
     """
     source = scene_source(config, split, workdir)
-    cfg = graph_config(config.data, source.num_history, source.num_future)
+    cfg = graph_config(config.data, source.num_history, source.num_future, split)
     cached = cache_build.preprocess(
         source,
         cfg,
@@ -277,6 +299,48 @@ def check_eval_config(workdir: str, config: ml_collections.ConfigDict) -> None:
             f"the run in {workdir!r} was trained with another model than the given config: "
             f"{'; '.join(diffs)}. Evaluate without --config to use its {CONFIG_FILE}"
         )
+
+
+def validation_record(split: cache_store.CachedSplit) -> dict[str, Any]:
+    """What a run's validation set is: its scenes (count and SHA-256 of their ids), targets
+    and the scenes that could not be built. Two sets with one record measure the same."""
+    ids = json.dumps(list(split.scene_ids)).encode()
+    return {
+        "num_scenes": len(split),
+        "num_targets": int(split.coverage.get("targets", {}).get("total", 0)),
+        "num_not_built": len(split.failed),
+        "scene_ids_sha256": hashlib.sha256(ids).hexdigest(),
+    }
+
+
+def check_validation_set(
+    workdir: str, split: cache_store.CachedSplit, *, resuming: bool, write: bool
+) -> None:
+    """Keeps a run's validation set fixed: a resumed run whose validation set differs from
+    the one its best checkpoint and metric curve were measured on (``VALIDATION_FILE``) is
+    refused, naming both; ``write`` records the set (the chief, once the check passed)."""
+    path = os.path.join(workdir, VALIDATION_FILE)
+    record = validation_record(split)
+    if resuming and os.path.exists(path):
+        files.refuse_symlink(path, "validation record")
+        try:
+            with open(path) as f:
+                saved = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: not a readable validation record ({e})") from None
+        if saved != record:
+            changed = [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in record.items()
+                       if saved.get(k) != v]  # fmt: skip
+            raise ValueError(
+                f"cannot resume the run in {workdir!r}: its validation set changed "
+                f"({'; '.join(changed)}), and its best checkpoint and the validation curve of "
+                "metrics.jsonl were measured on the old one. Resume with the data settings that "
+                "built it (e.g. data.num_val_scenes, data.data_dir, data.strict), or start a "
+                "new workdir"
+            )
+    if write:
+        with files.atomic_file(path) as f:
+            json.dump(record, f, indent=2)
 
 
 def write_config(workdir: str, config: ml_collections.ConfigDict) -> None:

@@ -161,6 +161,55 @@ class Scene:
         return self
 
 
+# ``map_problem``: a scene whose map comes from a file of its own (``meta["map_file"]``) and
+# none of whose targets is this close to a lane centerline is flagged: the map is most likely
+# another scene's (another city, another scenario) or has no lanes.
+MAP_NEAR_LANE_M = 20.0
+
+
+def map_problem(scene: Scene, near_m: float = MAP_NEAR_LANE_M) -> str | None:
+    """Why the scene's map seems not to be its own, or None.
+
+    Checked for scenes whose loader read the map from a separate file (``meta["map_file"]``:
+    INTERACTION's .osm, Argoverse 2's map JSON), where a wrong file is easy to give: the map
+    has no lanes, or none of the targets' current positions lies within ``near_m`` metres of
+    a lane centerline (the targets are outside the map's extent, or the lanes are somewhere
+    else). Scenes without targets or without a map file pass.
+    """
+    map_file = scene.meta.get("map_file") if isinstance(scene.meta, Mapping) else None
+    if not map_file:
+        return None
+    a = scene.agents
+    targets = np.asarray(a.is_target, bool) & np.asarray(a.valid, bool)[:, scene.current_step]
+    if not targets.any():
+        return None
+    where = f"scene {scene.scene_id!r}: map {map_file!r}"
+    if not scene.lanes:
+        return f"{where} has no lanes (0 lane-agent edges): is it the scene's map?"
+    xy = np.asarray(a.xy, np.float64)[targets, scene.current_step]  # [N, 2]
+    nearest = min(_distance_to_polyline(xy, lane.centerline).min() for lane in scene.lanes)
+    if nearest <= near_m:
+        return None
+    points = np.concatenate([np.asarray(lane.centerline, np.float64) for lane in scene.lanes])
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return (
+        f"{where}: no target lies within {near_m:g} m of a lane (nearest {nearest:.0f} m; "
+        f"targets around ({xy[0, 0]:.0f}, {xy[0, 1]:.0f}), lanes span x {lo[0]:.0f}..{hi[0]:.0f}, "
+        f"y {lo[1]:.0f}..{hi[1]:.0f}): the map is most likely another scene's"
+    )
+
+
+def _distance_to_polyline(xy: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """float64 [N]: each point's distance to the polyline ``line`` [P, 2]."""
+    line = np.asarray(line, np.float64)
+    start, seg = line[:-1], np.diff(line, axis=0)  # [S, 2]
+    length2 = np.maximum((seg**2).sum(-1), 1e-12)
+    rel = xy[:, None] - start[None]  # [N, S, 2]
+    t = np.clip((rel * seg[None]).sum(-1) / length2, 0.0, 1.0)
+    gap = rel - t[..., None] * seg[None]
+    return np.sqrt((gap**2).sum(-1)).min(axis=1)
+
+
 def _fail(scene: Scene, field: str, message: str) -> None:
     raise ValueError(f"scene {scene.scene_id!r}: field {field!r}: {message}")
 

@@ -4,7 +4,8 @@ evaluated by ``evaluation.evaluate``).
 With ``run_config`` and ``evaluation`` it is where the config is read; everything below takes
 plain arguments. Workdir layout (see the README)::
 
-  config.json  run.lock  metrics.jsonl  tensorboard/  plots/  checkpoints/{periodic,best}/
+  config.json  validation.json  run.lock  metrics.jsonl  tensorboard/  plots/
+  checkpoints/{periodic,best}/
   cache/  eval/
 """
 
@@ -108,6 +109,8 @@ def _train(
 
     train_source, train_split = run_config.load_split(config, workdir, "train", progress=chief)
     _, val_split = run_config.load_split(config, workdir, "val", progress=chief)
+    # One validation set for the whole run: "best" and the curve compare like with like.
+    run_config.check_validation_set(workdir, val_split, resuming=resuming, write=chief)
     sched = run_config.schedule(config, len(train_split))
     model = run_config.run_model(config, train_source.num_future)
     if chief and settings.auto_matmul_dtype:
@@ -149,8 +152,10 @@ def _train(
         cls_weight=settings.cls_weight,
         miss_threshold_m=settings.miss_threshold_m,
     )
-    eval_step = training.make_eval_step(model, miss_threshold_m=settings.miss_threshold_m)
-    predict = make_predict_fn(model)
+    # The validation graphs have every target of a scene (``run_config.BOUNDED_SPLIT``).
+    eval_model = run_config.eval_model(config, train_source.num_future)
+    eval_step = training.make_eval_step(eval_model, miss_threshold_m=settings.miss_threshold_m)
+    predict = make_predict_fn(eval_model)
     baseline = evaluation.constant_velocity_metrics(
         val_split,
         train_source.dt,

@@ -35,10 +35,11 @@ from hdgt_jax.commands import export as export_command
 from hdgt_jax.commands import predict
 from hdgt_jax.data import feeding
 from hdgt_jax.data.cache import records
+from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.datasets import synthetic as synthetic_dataset
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.simulators import synthetic
-from hdgt_jax.predictor import placeholder_scene, run_steps
+from hdgt_jax.predictor import placeholder_scene, run_steps, target_parts
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO.parent / "shared" / "fixtures"
@@ -116,7 +117,9 @@ def test_from_workdir_restores_the_config_and_the_checkpoints_parameters(run, pr
     assert predictor.config.to_dict() == config.to_dict()
     assert (predictor.dt, predictor.num_history, predictor.num_future) == (0.1, 10, 30)
     assert predictor.num_modes == config.model.num_modes == 3
-    assert predictor.graph_config == run_config.graph_config(config.data, 10, 30)
+    # Without the training split's bound on targets per scene: every target is predicted.
+    assert predictor.graph_config == run_config.graph_config(config.data, 10, 30, "test")
+    assert predictor.graph_config.max_targets == 0 and config.data.max_targets == 2
     assert predictor.batch_size == BATCH
     np.testing.assert_allclose(predictor.timestamps, np.arange(1, 31) * 0.1)
 
@@ -221,6 +224,61 @@ def test_scenes_of_another_layout_or_step_length_are_refused(predictor):
         predictor.predict([dataclasses.replace(scene, dt=0.2)])
 
 
+def _interaction_scenes(csv_name: str = "av2_0a1e6f0a", map_name: str = "") -> list:
+    folder = FIXTURES / "interaction"
+    map_path = folder / f"{map_name or csv_name}.osm"
+    paths = [str(folder / f"{csv_name}.csv")]
+    return list(registry.scenes_of_paths("interaction", paths, {"map": str(map_path)}))
+
+
+def test_every_target_is_predicted_beyond_the_runs_bounds(predictor):
+    """The real INTERACTION case 1 has 12 targets: more than the run's max_targets (2) and
+    its agent slots (6). Cut into parts of max_targets targets, every target is predicted,
+    in the scene's order, each as in its part predicted alone; smaller scenes around it keep
+    their own predictions whatever shares their batch."""
+    (big,) = _interaction_scenes()
+    targets = np.asarray(big.agents.is_target)
+    assert targets.sum() == 12 > predictor.graph_config.max_agents == 6
+    assert predictor.graph_config.max_targets == 0 and predictor.targets_per_part == 2
+    small = _val_scenes(predictor.config, 2)
+    got = predictor.predict([small[0], big, small[1]])
+    assert [p.scene_id for p in got] == [small[0].scene_id, big.scene_id, small[1].scene_id]
+    whole = got[1]
+    np.testing.assert_array_equal(whole.agent_ids, np.asarray(big.agents.ids)[targets])
+    assert whole.trajectories.shape == (12, 3, 30, 2) and np.isfinite(whole.trajectories).all()
+    parts = target_parts(big, predictor.targets_per_part)
+    assert len(parts) == 6 and sum(int(p.agents.is_target.sum()) for p in parts) == 12
+    alone = predictor.predict(parts)
+    np.testing.assert_array_equal(np.concatenate([p.agent_ids for p in alone]), whole.agent_ids)
+    np.testing.assert_array_equal(
+        np.concatenate([p.trajectories for p in alone]), whole.trajectories
+    )
+    np.testing.assert_array_equal(
+        np.concatenate([p.probabilities for p in alone]), whole.probabilities
+    )
+    for scene, mixed in zip(small, (got[0], got[2]), strict=True):
+        (own,) = predictor.predict([scene])
+        np.testing.assert_array_equal(own.trajectories, mixed.trajectories)
+    with pytest.raises(ValueError, match="12 targets do not fit one graph of max_agents=6"):
+        predictor.build_graph(big)
+
+
+def test_more_targets_than_max_targets_fit_one_graph(predictor):
+    """max_targets bounds the training graphs only: a scene of 3 targets (the run's bound is
+    2) is one graph of the unbounded eval model, and all 3 are predicted."""
+    (big,) = _interaction_scenes()
+    three = target_parts(big, 3)[0]
+    (graph,) = predictor.build_graphs(three)
+    assert int(graph.agent_is_target.sum()) == 3
+    (got,) = predictor.predict([three])
+    np.testing.assert_array_equal(
+        got.agent_ids, np.asarray(big.agents.ids)[big.agents.is_target][:3]
+    )
+    assert np.isfinite(got.trajectories).all()
+    with pytest.raises(ValueError, match="3 targets exceed max_targets=2"):
+        build_graph(three, run_config.graph_config(predictor.config.data, 10, 30))  # training's
+
+
 # ----------------------------------------------------------------------------------------
 # The predict CLI
 # ----------------------------------------------------------------------------------------
@@ -276,6 +334,36 @@ def test_cli_writes_parquet_for_real_scenes(run, tmp_path):
     assert len(set(data["scene_id"])) == 2 and set(data["mode"]) == {0, 1, 2}
     assert len(table.column_names) == 6 + 2 * 30
     assert all(np.isfinite(data["x_30"]))
+
+
+def test_cli_skip_bad_goes_on_past_a_damaged_file_and_warns_of_a_wrong_map(run, tmp_path, capsys):
+    workdir, _ = run
+    folder = FIXTURES / "interaction"
+    good = folder / "TestScenarioForScripts_vehicle_tracks_000.csv"
+    lines = good.read_text().splitlines()
+    lines[4] = lines[4].replace(",2.5,", ",abc,", 1)
+    bad = tmp_path / "TestScenarioForScripts_vehicle_tracks_001.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "pred.csv"
+    argv = ["--workdir", str(workdir), "--dataset", "interaction", str(bad), str(good),
+            "--map", str(folder / "TestScenarioForScripts.osm"), "--out", str(out)]  # fmt: skip
+    with pytest.raises(SystemExit):
+        _cli(*argv)
+    err = capsys.readouterr().err
+    assert "vehicle_tracks_001.csv" in err and "--skip-bad goes on without the file" in err
+    assert not out.exists()
+    _cli(*argv, "--skip-bad")
+    err = capsys.readouterr().err
+    assert re.search(r"skipping a file: .*vehicle_tracks_001\.csv", err), err
+    assert "skipped 1 file(s) and 0 scene(s)" in err
+    with open(out) as f:
+        assert len(list(csv.DictReader(f))) == (1 + 2) * 3  # the good file's 3 targets, K = 3
+    # The map of another scenario: predicted, with a warning per scene and a count.
+    _cli("--workdir", str(workdir), "--dataset", "interaction", str(good),
+         "--map", str(folder / "av2_0a1e6f0a.osm"), "--out", str(out))  # fmt: skip
+    err = capsys.readouterr().err
+    assert err.count("the map is most likely another scene's") == 2, err
+    assert "2 scene(s) have a map that seems not to be theirs" in err
 
 
 def test_cli_errors_are_one_line_and_name_the_way_out(run, tmp_path, capsys):

@@ -37,7 +37,7 @@ from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.graph import build_graph, graph_summary
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.data.simulators import synthetic
-from hdgt_jax.scene import Scene
+from hdgt_jax.scene import Scene, map_problem
 
 PRESETS = {"interaction": synthetic.INTERACTION_LIKE, "waymo": synthetic.WAYMO_LIKE}
 DATASETS = ("synthetic", *registry.DATASET_MODULES)
@@ -70,17 +70,27 @@ def _parser() -> common.FlagParser:
 def inspect_scenes(scenes: Iterable[Scene], cfg: GraphConfig, out=None):
     """Builds each scene's graph, writes one JSON line per scene, returns (scene, graph)s."""
     out = out or sys.stdout
-    built = []
+    built, wrong_maps = [], 0
     for i, scene in enumerate(scenes):
         graph = build_graph(scene, cfg, scene_index=i)
+        problem = map_problem(scene)
         row = {
             "scene_id": scene.scene_id,
             **graph_summary(graph),
             "num_dropped_agents": int(scene.meta.get("num_dropped_agents", 0)),
             **loader_counts(scene.meta),
+            "map_problem": problem,
         }
         out.write(json.dumps(row) + "\n")
+        if problem:
+            wrong_maps += 1
+            print(f"warning: {problem}", file=sys.stderr)
         built.append((scene, graph))
+    if wrong_maps:
+        print(
+            f"warning: {wrong_maps} of {len(built)} scenes have a map that seems not to be theirs",
+            file=sys.stderr,
+        )
     return built
 
 

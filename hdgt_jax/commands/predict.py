@@ -33,7 +33,7 @@ from hdgt_jax import files, viz
 from hdgt_jax.commands import common
 from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.datasets import synthetic as synthetic_dataset
-from hdgt_jax.scene import Scene
+from hdgt_jax.scene import Scene, map_problem
 
 DATASETS = ("synthetic", *registry.DATASET_MODULES)
 FORMATS = (".parquet", ".csv")
@@ -56,6 +56,12 @@ def _parser() -> common.FlagParser:
         "--num-scenes", type=int, default=None, help="at most this many (synthetic: required)"
     )
     p.add_argument("--split", default="test", help="synthetic: the generator's split")
+    p.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="go on past a file or scene that cannot be read or predicted; each one is named "
+        "and counted (default: stop at the first)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--verbosity", type=int, default=0, help="1: tracebacks for errors")
     return p
@@ -79,7 +85,8 @@ def run(args: Any) -> None:
         files.check_writable(os.path.join(args.plot, "x.png"), "--plot directory")
     _check_paths(args)
     predictor = Predictor.from_workdir(args.workdir, args.checkpoint, batch_size=args.batch_size)
-    scenes, total = _scenes(args, predictor)
+    checked = _CheckedScenes(predictor, args.skip_bad)
+    scenes, total = _scenes(args, predictor, checked)
     if args.plot:
         os.makedirs(args.plot, exist_ok=True)
     columns: list[dict[str, np.ndarray]] = []
@@ -121,6 +128,7 @@ def run(args: Any) -> None:
         + (f"; plots in {args.plot}" if args.plot else ""),
         file=sys.stderr,
     )
+    checked.report()
     if truncated:
         more = " ..." if len(truncated) > 5 else ""
         print(
@@ -148,8 +156,58 @@ def _check_paths(args: Any) -> None:
             )
 
 
-def _scenes(args: Any, predictor) -> tuple[Iterable[Scene], int | None]:
-    """The scenes to predict and, where known, how many."""
+class _CheckedScenes:
+    """The scenes to predict, each checked before the predictor sees it (``Scene.validate``,
+    the run's layout): a bad one stops the command, or with ``skip_bad`` is named on stderr,
+    counted and left out; so is a file that cannot be read (``on_file_error``; ``report``
+    says the totals). A scene whose map seems not to be its own
+    (``hdgt_jax.scene.map_problem``) is predicted, with a warning, and counted."""
+
+    def __init__(self, predictor: Any, skip_bad: bool):
+        self.predictor, self.skip_bad = predictor, skip_bad
+        self.skipped = {"file": 0, "scene": 0}
+        self.wrong_maps = 0
+
+    def scenes(self, scenes: Iterable[Scene]) -> Iterator[Scene]:
+        for scene in scenes:
+            try:
+                scene.validate()
+                self.predictor.check_scene(scene)
+            except ValueError as e:
+                self._bad(str(e), "scene")
+                continue
+            problem = map_problem(scene)
+            if problem:
+                self.wrong_maps += 1
+                print(f"warning: {problem}", file=sys.stderr)
+            yield scene
+
+    def on_file_error(self, path: str, error: ValueError) -> None:
+        message = str(error)
+        self._bad(message if path in message else f"{path}: {message}", "file")
+
+    def _bad(self, error: str, what: str) -> None:
+        if not self.skip_bad:
+            raise ValueError(f"{error} (--skip-bad goes on without the {what})")
+        self.skipped[what] += 1
+        print(f"skipping a {what}: {error}", file=sys.stderr)
+
+    def report(self) -> None:
+        if any(self.skipped.values()):
+            print(
+                f"skipped {self.skipped['file']} file(s) and {self.skipped['scene']} scene(s) "
+                "that could not be read or predicted (--skip-bad; each is named above)",
+                file=sys.stderr,
+            )
+        if self.wrong_maps:
+            print(
+                f"warning: {self.wrong_maps} scene(s) have a map that seems not to be theirs",
+                file=sys.stderr,
+            )
+
+
+def _scenes(args: Any, predictor, checked: _CheckedScenes) -> tuple[Iterable[Scene], int | None]:
+    """The scenes to predict (checked) and, where known, how many."""
     if args.dataset == "synthetic":
         data = predictor.config.data
         overrides = {
@@ -165,9 +223,11 @@ def _scenes(args: Any, predictor) -> tuple[Iterable[Scene], int | None]:
             preset=data.preset,
             overrides=overrides,
         )
-        return (source[i] for i in range(len(source))), len(source)
-    scenes = registry.scenes_of_paths(args.dataset, args.paths, registry.given_path_options(args))
-    return itertools.islice(scenes, args.num_scenes), args.num_scenes
+        return checked.scenes(source[i] for i in range(len(source))), len(source)
+    scenes = registry.scenes_of_paths(
+        args.dataset, args.paths, registry.given_path_options(args), on_error=checked.on_file_error
+    )
+    return itertools.islice(checked.scenes(scenes), args.num_scenes), args.num_scenes
 
 
 def _progress(scenes: Iterable[Scene], total: int | None, quiet: bool) -> Iterator[Scene]:
@@ -248,10 +308,15 @@ def save_plot(directory: str, prediction, graph, stem: str | None = None) -> str
     origin = np.asarray(graph.scene_origin, np.float64)
     traj = np.zeros((a, *prediction.trajectories.shape[1:]))
     probs = np.zeros((a, prediction.probabilities.shape[1]))
-    # The graph is drawn in its scene frame (global minus ``scene_origin``).
-    traj[slots], probs[slots] = prediction.trajectories - origin, prediction.probabilities
+    # The graph's targets among the prediction's (a scene cut into parts is drawn with its
+    # first part's graph), drawn in its scene frame (global minus ``scene_origin``).
+    rows = [int(np.flatnonzero(prediction.agent_ids == i)[0]) for i in graph.agent_id[slots]]
+    traj[slots] = prediction.trajectories[rows] - origin
+    probs[slots] = prediction.probabilities[rows]
     fig, ax = plt.subplots(figsize=(8, 8))
     note = ", padding truncated" if prediction.truncated else ""
+    if len(slots) < prediction.num_targets:
+        note += f", {len(slots)} of them drawn"
     title = (
         f"{prediction.scene_id}: {prediction.num_targets} targets, K={probs.shape[1]}{note}\n"
         f"metres from ({origin[0]:.1f}, {origin[1]:.1f})"

@@ -126,6 +126,30 @@ def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
     assert "train.num_steps:" not in message
 
 
+def test_resume_keeps_the_validation_set_and_max_targets_does_not_change_it(trained, tmp_path):
+    """The run's validation set is recorded; a resume that would measure another one is
+    refused before anything is written. max_targets bounds the training graphs only: with
+    another bound the validation set (and its targets) is the same."""
+    workdir, _, _ = trained
+    saved = json.loads((workdir / run_config.VALIDATION_FILE).read_text())
+    assert saved["num_scenes"] == 5 and saved["num_not_built"] == 0
+    config = tiny.get_config()
+    config.data.max_targets = 1
+    config.data.cache_dir = str(tmp_path / "cache")  # the run's own caches stay as they are
+    _, val = run_config.load_split(config, str(workdir), "val", progress=False)
+    assert run_config.validation_record(val) == saved
+    _, train_split = run_config.load_split(config, str(workdir), "train", progress=False)
+    assert train_split.failed  # the training graphs do keep the bound (scenes of 2 targets)
+    config.data.max_targets = tiny.get_config().data.max_targets
+    config.data.num_val_scenes = 3
+    before = (workdir / "metrics.jsonl").read_text()
+    with pytest.raises(ValueError, match="its validation set changed") as err:
+        train_loop.train_and_evaluate(config, str(workdir))
+    assert "num_scenes: 5 -> 3" in str(err.value) and "data.num_val_scenes" in str(err.value)
+    assert (workdir / "metrics.jsonl").read_text() == before
+    assert json.loads((workdir / run_config.VALIDATION_FILE).read_text()) == saved
+
+
 def test_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(
     trained, tmp_path, subprocess_env
 ):

@@ -81,19 +81,22 @@ def build_shard(
         "scene_ids": [],
         "scene_meta": [],
         "failed": [],
+        "map_problems": [],
         "truncation": {},
         "coverage": {},
         "schema": None,
     }
     try:
         for index in range(task.start, task.stop):
-            result = _build_one(source, graph_cfg, index)
+            result = _build_one(source, graph_cfg, index, strict=strict)
             if isinstance(result, str):
                 if strict:
                     raise ValueError(f"scene {index} of the split: {result}")
                 summary["failed"].append({"index": index, "error": result})
                 continue
-            scene_id, graph, meta = result
+            scene_id, graph, meta, map_problem = result
+            if map_problem:  # kept, warned about and counted (data.strict: a failure)
+                summary["map_problems"].append({"index": index, "problem": map_problem})
             arrays = records.graph_to_arrays(graph)
             del arrays["scene_index"]  # the position in the cached split, set when read
             if summary["schema"] is None:
@@ -269,18 +272,26 @@ def _build_shard_in_worker(task: ShardTask) -> dict[str, Any]:
     return build_shard(w["source"], w["graph_cfg"], w["directory"], task, strict=w["strict"])
 
 
-BuildResult = tuple[str, SceneGraph, Mapping[str, Any]] | str
+BuildResult = tuple[str, SceneGraph, Mapping[str, Any], str | None] | str
 
 
-def _build_one(source: SceneSource, graph_cfg: GraphConfig, index: int) -> BuildResult:
+def _build_one(
+    source: SceneSource, graph_cfg: GraphConfig, index: int, *, strict: bool = False
+) -> BuildResult:
+    """(scene id, graph, meta, map problem or None), or the error that stopped the scene
+    (a map that seems not to be the scene's is one under ``strict``)."""
     from hdgt_jax.data import graph as graph_lib
+    from hdgt_jax.scene import map_problem
 
     try:
         scene = source[index]
+        problem = map_problem(scene)
+        if problem and strict:
+            return f"{problem} (data.strict)"
         graph = graph_lib.build_graph(scene, graph_cfg, scene_index=index)
     except ValueError as e:  # loaders and validate() name the file, field and value
         return str(e)
-    return str(scene.scene_id), graph, dict(scene.meta)
+    return str(scene.scene_id), graph, dict(scene.meta), problem
 
 
 def write_manifest(
@@ -299,6 +310,14 @@ def write_manifest(
         log(f"skipping scene {f['index']}: {f['error']}")
     if failed:
         log(f"skipped {len(failed)} of {len(source)} scenes (set data.strict to stop instead)")
+    map_problems = [p for s in summaries for p in s.get("map_problems", [])]
+    for p in map_problems[:10]:
+        log(f"warning: scene {p['index']}: {p['problem']}")
+    if map_problems:
+        log(
+            f"warning: {len(map_problems)} of {len(source)} scenes have a map that seems not to "
+            "be theirs (kept; data.strict refuses them)"
+        )
     kept = [s for s in summaries if s["num_scenes"]]
     if not kept:
         raise ValueError(
@@ -324,6 +343,7 @@ def write_manifest(
         "scene_ids": [i for s in kept for i in s["scene_ids"]],
         "scene_meta": [m for s in kept for m in s["scene_meta"]],
         "failed": failed,
+        "map_problems": map_problems,
         "truncation": truncation,
         "coverage": coverage,
         "source": source.describe(),

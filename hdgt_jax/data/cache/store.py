@@ -29,8 +29,9 @@ if TYPE_CHECKING:
 # Bump when the cached arrays change meaning (graph building, layout), so old caches are not
 # read as new ones. 8: lanes carry boundary types, speed limit and intersection flag; left /
 # right lane edges stay inside the stretch the map states; topology completed both ways.
-# 9: agent_id is int64 (track ids beyond int32 stay exact).
-CACHE_FORMAT_VERSION = 9
+# 9: agent_id is int64 (track ids beyond int32 stay exact). 10: the manifest counts the
+# scenes whose map seems not to be theirs (``map_problems``); caches built before did not check.
+CACHE_FORMAT_VERSION = 10
 MANIFEST = "manifest.json"
 
 
@@ -151,6 +152,8 @@ class CachedSplit:
       scene_meta: the loader's ``Scene.meta`` of each scene (submissions, reports).
       failed: scenes of the source that could not be read or built and were skipped:
         ``{"index", "error"}`` each.
+      map_problems: scenes kept although their map seems not to be theirs
+        (``hdgt_jax.scene.map_problem``): ``{"index", "problem"}`` each.
       coverage: per node / edge kind, how much of the padding the split uses: ``capacity``
         (slots per scene), ``total`` (real slots over the split), ``max`` (most in one
         scene); edge kinds also ``max_in`` (most in-edges of one node) and ``cap_in``.
@@ -162,6 +165,7 @@ class CachedSplit:
     directory: str
     scene_meta: tuple[Mapping[str, Any], ...] = ()
     failed: tuple[Mapping[str, Any], ...] = ()
+    map_problems: tuple[Mapping[str, Any], ...] = ()
     coverage: Mapping[str, Mapping[str, int]] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -264,6 +268,7 @@ def load_cache(directory: str, *, verify: bool = True) -> CachedSplit:
         directory=directory,
         scene_meta=tuple(manifest["scene_meta"]),
         failed=tuple(manifest["failed"]),
+        map_problems=tuple(manifest.get("map_problems", ())),
         coverage=manifest["coverage"],
     )
 

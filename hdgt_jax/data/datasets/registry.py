@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from hdgt_jax.data.datasets.base import SceneSource
@@ -78,10 +78,20 @@ def path_kwargs(dataset: str, given: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def scenes_of_paths(dataset: str, paths: Sequence[str], options: Mapping[str, Any]) -> Iterator:
+def scenes_of_paths(
+    dataset: str,
+    paths: Sequence[str],
+    options: Mapping[str, Any],
+    *,
+    on_error: Callable[[str, ValueError], None] | None = None,
+) -> Iterator:
     """The scenes of every path (``scenes_from_path`` with the path options), in order. A
     path without a scene (an empty file, a header-only CSV, a folder without track files) is
-    said on stderr, ``0 scenes in PATH``; ValueError when no path has any."""
+    said on stderr, ``0 scenes in PATH``; ValueError when no path has any.
+
+    A path whose reading raises ValueError ends the iteration with that error, or with
+    ``on_error`` is handed to ``on_error(path, error)`` (which may raise) and the next path
+    is read (the scenes of the path read before the error have been yielded)."""
     import sys
 
     module = dataset_module(dataset)
@@ -89,9 +99,16 @@ def scenes_of_paths(dataset: str, paths: Sequence[str], options: Mapping[str, An
     total = 0
     for path in paths:
         count = 0
-        for scene in module.scenes_from_path(path, **kwargs):
-            count += 1
-            yield scene
+        try:
+            for scene in module.scenes_from_path(path, **kwargs):
+                count += 1
+                yield scene
+        except ValueError as e:
+            if on_error is None:
+                raise
+            on_error(path, e)
+            total += count
+            continue
         if not count:
             print(f"warning: 0 scenes in {path} (dataset {dataset!r})", file=sys.stderr)
         total += count

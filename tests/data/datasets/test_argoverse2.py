@@ -670,3 +670,17 @@ def test_track_ids_beyond_int32_stay_exact_in_the_graph(tmp_path):
     g.validate()
     assert g.agent_id.dtype == np.int64
     assert 5_000_000_000 in set(np.asarray(g.agent_id)[np.asarray(g.agent_is_target)].tolist())
+
+
+def test_a_map_of_another_city_under_the_scenarios_name_is_said(scene, tmp_path):
+    """The AV2 fixture's parquet beside a Miami map named as its own: 0 lane-agent edges
+    before; now ``map_problem`` names the map and the distance."""
+    from hdgt_jax.scene import map_problem
+
+    assert map_problem(scene) is None
+    shutil.copy(PARQUET, tmp_path / PARQUET.name)
+    shutil.copy(AV2_DIR / "maps_only" / sorted(MAPS_ONLY)[0], tmp_path / MAP_JSON.name)
+    wrong = av2.read_scenario_dir(str(tmp_path))
+    problem = map_problem(wrong)
+    assert problem and f"map '{MAP_JSON.name}': no target lies within 20 m of a lane" in problem
+    assert int(graph_summary(build_graph(wrong, CFG))["edges"]["agent2lane"]) == 0

@@ -17,6 +17,7 @@ from hdgt_jax.data.datasets import interaction, interaction_csv, lanelet_map
 from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.enums import AgentType, LaneType, SignType
+from hdgt_jax.scene import map_problem
 
 FIXTURES = pathlib.Path(__file__).resolve().parents[3] / ".." / "shared" / "fixtures"
 DIR = FIXTURES / "interaction"
@@ -582,3 +583,43 @@ def test_a_node_coordinate_that_is_not_a_number_names_file_node_and_value(tmp_pa
         ValueError, match=rf"damaged\.osm: node {node.group(1)}: field 'lon': 'abc' is not a number"
     ):
         list(interaction.scenes_from_path(str(TEST_CSV), map_path=str(damaged)))
+
+
+def test_a_map_of_another_scenario_is_said_counted_and_refused_when_strict(tmp_path):
+    """The challenge layout with another scenario's map under the scenario's name: the scene
+    is kept with a warning and counted in the manifest; data.strict refuses it. A map
+    without lanelets is said the same way."""
+    from hdgt_jax.data.cache import build as cache_build
+    from hdgt_jax.data.datasets import registry
+
+    root = tmp_path / "data"
+    (root / "maps").mkdir(parents=True)
+    (root / "val").mkdir()
+    shutil.copy(TEST_OSM, root / "maps" / "Converted.osm")  # another scenario's map
+    shutil.copy(AV2_CSV, root / "val" / "Converted_val.csv")
+    source = registry.load_scenes("interaction", "val", data_dir=str(root))
+    cfg = GraphConfig(num_history=10, num_future=30)
+    logs: list[str] = []
+    cached = cache_build.preprocess(
+        source, cfg, str(tmp_path / "cache"), split="val", log=logs.append, progress=False
+    )
+    assert len(cached) == 1 and not cached.failed
+    ((problem,),) = [[p["problem"] for p in cached.map_problems]]
+    assert "map 'Converted.osm': no target lies within 20 m of a lane" in problem
+    assert "the map is most likely another scene's" in problem
+    assert any("1 of 1 scenes have a map that seems not to be theirs" in line for line in logs)
+    with pytest.raises(ValueError, match=r"another scene's \(data\.strict\)"):
+        cache_build.preprocess(
+            source, cfg, str(tmp_path / "strict"), split="val", strict=True, progress=False,
+            log=logs.append,
+        )  # fmt: skip
+    # A map without lanelets: every lanelet relation removed.
+    text = TEST_OSM.read_text()
+    kept = re.sub(r"<relation\b.*?</relation>", "", text, flags=re.S)
+    assert kept != text
+    (root / "maps" / "Converted.osm").write_text(kept)
+    source = registry.load_scenes("interaction", "val", data_dir=str(root))
+    problem = map_problem(source[0])
+    assert problem and "has no lanes" in problem
+    shutil.copy(AV2_OSM, root / "maps" / "Converted.osm")  # its own map: nothing to say
+    assert map_problem(registry.load_scenes("interaction", "val", data_dir=str(root))[0]) is None

@@ -307,7 +307,7 @@ def _history_only(name: str, directory: Path) -> None:
 @pytest.fixture(scope="module")
 def waymo_run(tmp_path_factory):
     """A run of configs/waymo.py with a tiny model and drawn parameters (written the way
-    train.py writes it), and a test split of the three fixtures, history only. max_targets=5
+    train.py writes it), and a test split of the three fixtures, history only. max_agents=5
     makes the av2 scenario (6 tracks to predict) fail to build."""
     root = tmp_path_factory.mktemp("waymo_submission")
     (root / "data" / "testing").mkdir(parents=True)
@@ -315,7 +315,7 @@ def waymo_run(tmp_path_factory):
         _history_only(name, root / "data" / "testing")
     config = waymo_config.get_config()
     config.data.data_dir = str(root / "data")
-    config.data.max_targets = 5
+    config.data.max_agents = config.data.max_targets = 5
     config.model.update(hidden=16, num_layers=1, allow_unreachable=True, num_heads=2, num_modes=6)
     config.train.update(batch_size=2, eval_batch_size=2)
     workdir = root / "run"
@@ -360,16 +360,28 @@ def test_evaluate_cli_writes_the_submission_of_the_test_split(waymo_run, tmp_pat
         "--submission-method-link=https://example.com/hdgt", "--submission-uses-camera",
         "--submission-public-model-names=none",
     ]  # fmt: skip
-    proc = subprocess.run(
-        [sys.executable, "evaluate.py", *flags],
-        cwd=REPO,
-        env=subprocess_env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+
+    def evaluate(*more):
+        return subprocess.run(
+            [sys.executable, "evaluate.py", *flags, *more],
+            cwd=REPO,
+            env=subprocess_env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+
+    # A scene that could not be built: no incomplete submission without being asked for.
+    refused = evaluate()
+    assert refused.returncode == 1 and not out.exists()
+    (line,) = [x for x in refused.stderr.splitlines() if x.startswith("error: ")]
+    assert "--submission: 1 of the 3 test scenes could not be built" in line
+    assert "6 targets do not fit into max_agents=5" in line
+    assert "--submission-allow-missing" in line
+    proc = evaluate("--submission-allow-missing")
     assert proc.returncode == 0, proc.stderr[-5000:]
     assert "NOT predicted: 1 scenarios and 6 tracks to predict" in proc.stdout
+    assert "1 of the 3 test scenes could not be built and are in no metric" in proc.stderr
     (shard,) = ws.read(str(out)).values()
     expected = {**ws.check_request(str(out), HEADER)}
     expected["num_model_parameters"] = ws.format_parameter_count(num_params)
@@ -380,7 +392,7 @@ def test_evaluate_cli_writes_the_submission_of_the_test_split(waymo_run, tmp_pat
     av2_id, av2_tracks = _official(NAMES[0])
     (failed,) = report["missing_scenarios"]
     assert failed["scenario_id"] == av2_id and failed["tracks_to_predict"] == av2_tracks
-    assert "exceed max_targets=5" in failed["error"]
+    assert "do not fit into max_agents=5" in failed["error"]
     assert report["num_missing_tracks"] == len(av2_tracks) and report["missing_tracks"] == []
     # The written scenarios: every track to predict, the 2 Hz subsample of Predictor's.
     predictor = Predictor.from_workdir(str(workdir), batch_size=2)
