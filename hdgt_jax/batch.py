@@ -258,18 +258,39 @@ def _tree_stack(graphs: list[SceneGraph]) -> Batch:
     return jax.tree.map(lambda *xs: np.stack(xs), *graphs)
 
 
+# ``Prediction.frame``: the scene frame (what the jitted program returns) or the dataset's.
+SCENE_FRAME, GLOBAL_FRAME = "scene", "global"
+
+
 @flax.struct.dataclass
 class Prediction:
     """Output of the jitted batch inference function.
 
     Attributes:
-      trajectories: float32 [B, A, K, F, 2]  positions in the scene frame (the dataset's
-                                             global frame minus ``scene_origin``), modes sorted by
-                                             probability (most likely first).
-      probabilities: float32 [B, A, K]       mode probabilities (softmax), sorted descending.
-      target_mask: bool [B, A]               which rows are prediction targets.
+      trajectories: [B, A, K, F, 2]  positions in the frame ``frame`` names, modes sorted by
+                                     probability (most likely first).
+      probabilities: float32 [B, A, K]  mode probabilities (softmax), sorted descending.
+      target_mask: bool [B, A]       which rows are prediction targets.
+      frame: "scene" (float32; the dataset's global frame minus the batch's
+        ``scene_origin``: what the jitted program returns) or "global" (float64, the
+        origin added once by ``in_global_frame``). Static: it is part of the type a
+        program returns, not an array.
     """
 
     trajectories: chex.Array
     probabilities: chex.Array
     target_mask: chex.Array
+    frame: str = flax.struct.field(pytree_node=False, default=SCENE_FRAME)
+
+    def in_global_frame(self, scene_origin: np.ndarray) -> Prediction:
+        """This host prediction in the dataset's global frame: float64 trajectories plus
+        ``scene_origin`` [B, 2] (the batch's). Raises ValueError on a prediction already in
+        the global frame, so the origin is never added twice."""
+        if self.frame != SCENE_FRAME:
+            raise ValueError(
+                f"the prediction is in the {self.frame!r} frame already: scene_origin is added once"
+            )
+        origin = np.asarray(scene_origin, np.float64)[:, None, None, None, :]
+        return self.replace(
+            trajectories=np.asarray(self.trajectories, np.float64) + origin, frame=GLOBAL_FRAME
+        )

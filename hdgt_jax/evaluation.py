@@ -68,6 +68,7 @@ def target_rows(
     """
     b, a = np.nonzero(np.asarray(pred.target_mask) & np.asarray(batch.agent_is_target))
     origin = np.asarray(batch.scene_origin[b], np.float64)  # [N, 2] scene -> global frame
+    world = pred.in_global_frame(batch.scene_origin)
     ref = np.asarray(batch.agent_ref[b, a], np.float64)  # [N, 3], scene frame
     ref[:, :2] += origin
     hist = np.asarray(batch.agent_hist[b, a, -1], np.float64)  # current step, agent frame
@@ -78,7 +79,7 @@ def target_rows(
         "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
         "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
         "is_ego": np.asarray(batch.agent_is_ego[b, a], bool),
-        "traj": np.asarray(pred.trajectories[b, a], np.float64) + origin[:, None, None],
+        "traj": world.trajectories[b, a],
         "prob": np.asarray(pred.probabilities[b, a], np.float64),
         "gt": geometry.to_global(np.asarray(batch.agent_future[b, a], np.float64), ref[:, None]),
         "gt_mask": np.asarray(batch.agent_future_mask[b, a], bool),
@@ -571,8 +572,7 @@ def scene_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str,
         "agent_id": np.asarray(batch.agent_id[b, a], np.int64),
         "agent_type": np.asarray(batch.agent_type[b, a], np.int32),
         # Global frame: float64, since the scene origin may be millions of metres away.
-        "trajectories": np.asarray(pred.trajectories[b, a], np.float64)
-        + np.asarray(batch.scene_origin[b], np.float64)[:, None, None],
+        "trajectories": pred.in_global_frame(batch.scene_origin).trajectories[b, a],
         "probabilities": np.asarray(pred.probabilities[b, a], np.float32),
     }
 

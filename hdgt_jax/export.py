@@ -290,10 +290,10 @@ class ExportedPredictor:
             k: np.asarray(v)[:n]
             for k, v in jax.device_get(self._call(self._params, inputs)).items()
         }
-        if "scene_origin" in arrays:  # scene frame -> global frame, on the host in float64
-            origin = np.asarray(arrays["scene_origin"], np.float64)[:, None, None, None]
-            out["trajectories"] = out["trajectories"].astype(np.float64) + origin
-        return Prediction(**out)
+        pred = Prediction(**out)  # the program's scene frame
+        if "scene_origin" in arrays:  # -> the global frame, on the host in float64
+            pred = pred.in_global_frame(arrays["scene_origin"])
+        return pred
 
     def _input(self, name: str, value: np.ndarray, n: int) -> np.ndarray:
         spec = self._inputs[name]

@@ -1,5 +1,6 @@
-"""Jitted batch inference: trajectories in each scene's frame (add ``batch.scene_origin`` for
-the dataset's global frame, as ``Predictor`` and the exported program do, once) and sorted
+"""Jitted batch inference: trajectories in each scene's frame (``Prediction.frame`` says so;
+``Prediction.in_global_frame(batch.scene_origin)`` gives the dataset's global frame, as
+``Predictor`` and the exported program do, and refuses to add the origin twice) and sorted
 mode probabilities."""
 
 from __future__ import annotations

@@ -285,11 +285,11 @@ class Predictor:
         trajectories, probabilities, truncation = [], [], {}
         for graph, (pred, row) in zip(parts, rows, strict=True):
             slots = np.flatnonzero(graph.agent_is_target)
-            # The program predicts in the scene frame; its origin is added here.
-            trajectories.append(
-                np.asarray(pred.trajectories[row, slots], np.float64)
-                + np.asarray(graph.scene_origin, np.float64)
+            # The program predicts in the scene frame; its origin is added here, once.
+            world = pred.in_global_frame(
+                np.broadcast_to(graph.scene_origin, (len(pred.target_mask), 2))
             )
+            trajectories.append(world.trajectories[row, slots])
             probabilities.append(np.asarray(pred.probabilities[row, slots], np.float32))
             for k, v in graph.num_truncated.items():
                 truncation[k] = max(truncation.get(k, 0), int(v))

@@ -9,6 +9,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hdgt_jax.batch import Prediction, collate
 from hdgt_jax.inference import make_predict_fn
@@ -59,6 +60,17 @@ def test_prediction_shapes_sorting_and_global_frame():
     )
     real = np.asarray(batch.agent_mask)
     np.testing.assert_allclose(pred.trajectories[real], expected[real], rtol=1e-5, atol=1e-4)
+
+    # The frame is part of the returned type: the scene's, moved to the global frame once.
+    assert pred.frame == "scene"
+    origin = np.array([[3.0e6, -4.0e5], [1.0, 2.0]])
+    world = jax.device_get(pred).in_global_frame(origin)
+    assert world.frame == "global" and world.trajectories.dtype == np.float64
+    np.testing.assert_array_equal(
+        world.trajectories - origin[:, None, None, None], np.asarray(pred.trajectories, np.float64)
+    )
+    with pytest.raises(ValueError, match="in the 'global' frame already"):
+        world.in_global_frame(origin)
 
 
 def test_predict_compiles_once_per_padding():

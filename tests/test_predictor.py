@@ -401,7 +401,7 @@ program = export.load(sys.argv[1])
 inputs = dict(np.load(sys.argv[2]))
 full, first = program(inputs), program({k: v[:1] for k, v in inputs.items()})
 np.savez(sys.argv[3], trajectories=full.trajectories, probabilities=full.probabilities,
-         target_mask=full.target_mask, first=first.trajectories)
+         target_mask=full.target_mask, first=first.trajectories, frame=full.frame)
 print(",".join(sorted(m for m in sys.modules if m.startswith("hdgt_jax"))))
 """
 
@@ -457,6 +457,7 @@ def test_exported_program_matches_the_live_model_without_the_model_code(
     # The live program's scene frame plus the graphs' origins: the global frame, float64.
     expected = np.asarray(live.trajectories, np.float64) + batch.scene_origin[:, None, None, None]
     assert out["trajectories"].dtype == np.float64
+    assert live.frame == "scene" and str(out["frame"]) == "global"
     np.testing.assert_array_equal(out["target_mask"], live.target_mask)
     np.testing.assert_allclose(out["trajectories"], expected, rtol=0, atol=1e-5)
     np.testing.assert_allclose(out["probabilities"], live.probabilities, rtol=0, atol=1e-6)
