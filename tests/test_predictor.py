@@ -364,6 +364,11 @@ def test_cli_skip_bad_goes_on_past_a_damaged_file_and_warns_of_a_wrong_map(run, 
     err = capsys.readouterr().err
     assert err.count("the map is most likely another scene's") == 2, err
     assert "2 scene(s) have a map that seems not to be theirs" in err
+    # The same file twice: its scene ids come again, which is said.
+    _cli("--workdir", str(workdir), "--dataset", "interaction", str(good), str(good),
+         "--map", str(folder / "TestScenarioForScripts.osm"), "--out", str(out))  # fmt: skip
+    err = capsys.readouterr().err
+    assert re.search(r"scene id '.*/1' again \(scenes 1 and 3\)", err), err
 
 
 def test_cli_errors_are_one_line_and_name_the_way_out(run, tmp_path, capsys):
