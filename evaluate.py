@@ -26,9 +26,7 @@ from hdgt_jax.commands import common
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory of the training run.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "latest", "'latest', 'best' or a step number.")
-_DISTRIBUTED = flags.DEFINE_bool(
-    "distributed", False, "Call jax.distributed.initialize() first (multi-host runs)."
-)
+_DISTRIBUTED = common.define_distributed_flags()
 _SPLIT = flags.DEFINE_enum("split", "val", ["train", "val", "test"], "Split to evaluate.")
 _SUBMISSION = flags.DEFINE_string(
     "submission",
@@ -94,7 +92,10 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
     with common.one_line_errors(flags.FLAGS.verbosity >= 1):
-        run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
+        settings = common.distributed_settings(_DISTRIBUTED)
+        run_config.setup_process(
+            settings.pop("distributed"), flags.FLAGS["verbosity"].present, **settings
+        )
         if _BASELINE.value == "constant_velocity" and flags.FLAGS["checkpoint"].present:
             raise ValueError(
                 "--checkpoint: the constant_velocity baseline reads no checkpoint; drop the flag"

@@ -15,9 +15,7 @@ from hdgt_jax.commands import common
 _DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs", "default.py")
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints, logs and plots.")
-_DISTRIBUTED = flags.DEFINE_bool(
-    "distributed", False, "Call jax.distributed.initialize() first (multi-host runs)."
-)
+_DISTRIBUTED = common.define_distributed_flags()
 _CONFIG = config_flags.DEFINE_config_file(
     "config", _DEFAULT_CONFIG, "Training configuration file.", lock_config=True
 )
@@ -28,7 +26,10 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
     with common.one_line_errors(flags.FLAGS.verbosity >= 1):
-        run_config.setup_process(_DISTRIBUTED.value, flags.FLAGS["verbosity"].present)
+        settings = common.distributed_settings(_DISTRIBUTED)
+        run_config.setup_process(
+            settings.pop("distributed"), flags.FLAGS["verbosity"].present, **settings
+        )
         train_loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
 
 

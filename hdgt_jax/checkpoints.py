@@ -48,15 +48,24 @@ class Checkpoints:
             raise ValueError(f"train.keep_checkpoints must be >= 1, got {keep}")
         self.directory = os.path.abspath(directory)
         self.best_metric = best_metric
+        # Both managers may save the same step at once (a periodic step that is also the best
+        # so far): with several processes their barriers must not share a name (orbax names
+        # them by step: "Barrier _async_write_complete.N is already ongoing").
         self.periodic = ocp.CheckpointManager(
             os.path.join(self.directory, PERIODIC),
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep, create=True, multiprocessing_options=_barriers(PERIODIC)
+            ),
             item_names=("state", "extra"),
         )
         self.best = ocp.CheckpointManager(
             os.path.join(self.directory, BEST),
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=1, best_fn=lambda m: m[best_metric], best_mode="min", create=True
+                max_to_keep=1,
+                best_fn=lambda m: m[best_metric],
+                best_mode="min",
+                create=True,
+                multiprocessing_options=_barriers(BEST),
             ),
             item_names=("state", "extra"),
         )
@@ -225,6 +234,11 @@ class Checkpoints:
     def close(self) -> None:
         self.periodic.close()
         self.best.close()
+
+
+def _barriers(kind: str) -> ocp.options.MultiprocessingOptions:
+    """Multi-process options of one manager: barrier names of its own."""
+    return ocp.options.MultiprocessingOptions(barrier_sync_key_prefix=f"hdgt_{kind}")
 
 
 def _save_args(state: Any, extra: dict[str, Any]) -> ocp.args.Composite:

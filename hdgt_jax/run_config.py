@@ -71,15 +71,46 @@ MODELS: Mapping[str, type[nn.Module]] = {"hdgt": HDGT, "mlp": MLPBaseline}
 # ----------------------------------------------------------------------------------------
 
 
-def setup_process(distributed: bool, verbosity_flag_present: bool) -> None:
-    """Shared start of the entry scripts: quiet library logs, optional multi-host start."""
+def setup_process(
+    distributed: bool,
+    verbosity_flag_present: bool,
+    *,
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    heartbeat_timeout: int = 60,
+) -> None:
+    """Shared start of the entry scripts: quiet library logs, optional multi-process start.
+
+    With ``distributed`` this process joins the others (``jax.distributed.initialize``: the
+    explicit settings, or those a cluster launcher sets); CPU devices use gloo collectives. A
+    process that dies fails the others within ``heartbeat_timeout`` seconds instead of
+    leaving them waiting."""
     if not verbosity_flag_present:
         # Library INFO logs (orbax) drown the progress bars; --verbosity=0 shows them.
         from absl import logging
 
         logging.set_verbosity(logging.WARNING)
     if distributed:
-        jax.distributed.initialize()
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        try:
+            jax.distributed.initialize(
+                coordinator_address=coordinator_address,
+                num_processes=num_processes,
+                process_id=process_id,
+                heartbeat_timeout_seconds=int(heartbeat_timeout),
+                initialization_timeout=300,
+            )
+        except (RuntimeError, ValueError) as e:
+            raise ValueError(
+                f"--distributed: could not join the other processes ({e}); give "
+                "--coordinator_address, --num_processes and --process_id, or start the "
+                "processes with a cluster launcher JAX detects (see the README)"
+            ) from None
+    elif any(v is not None for v in (coordinator_address, num_processes, process_id)):
+        raise ValueError(
+            "--coordinator_address / --num_processes / --process_id need --distributed"
+        )
 
 
 # The split whose graphs keep the bound on targets per scene (``data.max_targets``): it bounds

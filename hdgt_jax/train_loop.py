@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import signal
@@ -419,6 +421,7 @@ class _Loop:
         """A periodic checkpoint (if ``periodic``) and a best one (if ``val`` improves);
         ``data_state`` is the input pipeline's state after the batch of ``step``."""
         epoch, index = divmod(step, self.sched.steps_per_epoch)
+        _check_same_on_every_process(data_state, step)
         extra = {
             "step": step,
             "epoch": epoch,
@@ -534,6 +537,23 @@ def _agree(flag: bool) -> bool:
     if jax.process_count() == 1:
         return flag
     return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
+
+
+def _check_same_on_every_process(data_state: Mapping[str, Any], step: int) -> None:
+    """The checkpoint holds process 0's input-pipeline state, which every process restores:
+    each process's pipeline reads its own slice of the same seeded order, so their states
+    (positions) agree; a RuntimeError says so where they do not."""
+    if jax.process_count() == 1:
+        return
+    text = json.dumps(data_state, sort_keys=True, default=str).encode()
+    digest = np.frombuffer(hashlib.sha256(text).digest()[:8], np.int64)
+    every = np.asarray(multihost_utils.process_allgather(digest)).reshape(-1)
+    if not (every == every[0]).all():
+        raise RuntimeError(
+            f"step {step}: the input pipelines of the processes are at different positions "
+            "(their states differ), so a checkpoint of process 0's state would not resume "
+            "the others; every process must run with the same train.loader_workers and data"
+        )
 
 
 def poison_batch(batch: Batch) -> Batch:

@@ -165,3 +165,42 @@ class FlagParser:
 def _usage_error(prog: str, message: str) -> None:
     print(f"error: {message} (see {prog} --help)", file=sys.stderr)
     sys.exit(1)
+
+
+def define_distributed_flags() -> dict:
+    """``--distributed`` and the explicit settings of ``jax.distributed.initialize`` on absl's
+    global flags (``train.py``, ``evaluate.py``); returns the flag holders by name. Without
+    the explicit settings JAX detects them from the cluster launcher (SLURM, Open MPI,
+    Kubernetes, Cloud TPU); see the README's section on several processes."""
+    from absl import flags
+
+    return {
+        "distributed": flags.DEFINE_bool(
+            "distributed",
+            False,
+            "Run as one of several processes (jax.distributed.initialize() first).",
+        ),
+        "coordinator_address": flags.DEFINE_string(
+            "coordinator_address",
+            None,
+            "--distributed: host:port of process 0's coordination service (default: from "
+            "the cluster launcher or JAX_COORDINATOR_ADDRESS).",
+        ),
+        "num_processes": flags.DEFINE_integer(
+            "num_processes", None, "--distributed: how many processes (default: detected)."
+        ),
+        "process_id": flags.DEFINE_integer(
+            "process_id", None, "--distributed: this process's index (default: detected)."
+        ),
+        "heartbeat_timeout": flags.DEFINE_integer(
+            "heartbeat_timeout",
+            60,
+            "--distributed: seconds without a heartbeat after which a lost process fails "
+            "the others.",
+        ),
+    }
+
+
+def distributed_settings(holders: dict) -> dict:
+    """The values of ``define_distributed_flags``' flags, for ``run_config.setup_process``."""
+    return {name: holder.value for name, holder in holders.items()}

@@ -49,8 +49,9 @@ def test_prepare_needs_somewhere_to_write():
 
 
 def test_the_beam_runner_writes_the_cache_the_local_runner_writes(tmp_path, subprocess_env):
-    """``--runner beam`` (Beam's DirectRunner, from the command line) and the local runner
-    give the same shards, byte for byte, and the same manifest."""
+    """``--runner beam`` (Beam's DirectRunner in multi-process mode, 2 worker processes,
+    from the command line) and the local runner give the same shards, byte for byte, and the
+    same manifest."""
     local = tmp_path / "local"
     (summary,) = prepare(tiny.get_config(), str(local), ["val"], progress=False, num_workers=0)
     beam = tmp_path / "beam"
@@ -62,7 +63,8 @@ def test_the_beam_runner_writes_the_cache_the_local_runner_writes(tmp_path, subp
             "hdgt_jax.commands.prepare",
             *args,
             "--num-workers=0",
-            "--beam-args=--runner=DirectRunner --direct_num_workers=1",
+            "--beam-args=--runner=DirectRunner --direct_running_mode=multi_processing "
+            "--direct_num_workers=2",
         ],
         cwd=REPO,
         env=subprocess_env,
@@ -71,6 +73,7 @@ def test_the_beam_runner_writes_the_cache_the_local_runner_writes(tmp_path, subp
         timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stderr.count("Python sdk harness exiting") == 2  # two worker processes
     beam_summary = json.loads(result.stdout.strip().splitlines()[-1])
     name = os.path.basename(summary["cache"])
     assert beam_summary == {**summary, "cache": str(beam / "cache" / name)}
