@@ -313,6 +313,9 @@ def waymo_run(tmp_path_factory):
     (root / "data" / "testing").mkdir(parents=True)
     for name in NAMES:
         _history_only(name, root / "data" / "testing")
+    (root / "data" / "validation").mkdir()
+    for name in NAMES:  # the val split: the records with their futures
+        os.symlink(FIXTURES / f"{name}.tfrecord", root / "data" / "validation" / f"{name}.tfrecord")
     config = waymo_config.get_config()
     config.data.data_dir = str(root / "data")
     config.data.max_agents = config.data.max_targets = 5
@@ -417,3 +420,47 @@ def test_evaluate_cli_writes_the_submission_of_the_test_split(waymo_run, tmp_pat
                 xy = np.stack([scored.trajectory.center_x, scored.trajectory.center_y], -1)
                 np.testing.assert_allclose(xy, traj[k, 4::5], rtol=0, atol=1e-2)
                 assert scored.confidence == pytest.approx(prob[k], abs=1e-6)
+
+
+def test_distributed_evaluation_gives_the_benchmark_metrics_of_one_process(
+    waymo_run, tmp_path, subprocess_env
+):
+    """evaluate.py --distributed with 2 processes (one CPU device each) merges both
+    processes' accumulators: the generic metrics and Waymo's metric set (mAP, overlap with
+    every object of the scenario) are those of one process."""
+    from tests.end_to_end.test_multiprocess import _pair
+
+    workdir, _, _ = waymo_run
+    result = workdir / "eval" / "val_latest.json"
+    args = [f"--workdir={workdir}", "--split=val"]
+    alone = subprocess.run(
+        [sys.executable, "evaluate.py", *args], cwd=REPO, env=subprocess_env,
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    one = json.loads(result.read_text())
+    result.unlink()
+    codes, logs = _pair("evaluate.py", args, subprocess_env, tmp_path, "eval")
+    assert codes == [0, 0], [log[-3000:] for log in logs]
+    two = json.loads(result.read_text())
+    assert two["num_targets"] == one["num_targets"] > 0
+    for key in ("minADE", "minFDE", "MR", "brier_minFDE"):
+        assert two[key] == pytest.approx(one[key], rel=1e-5), key
+    flat_one, flat_two = _flat(one["benchmark"]["metrics"]), _flat(two["benchmark"]["metrics"])
+    assert flat_one.keys() == flat_two.keys() and len(flat_one) > 40
+    for key, value in flat_one.items():
+        if value is None:
+            assert flat_two[key] is None, key
+        else:
+            assert flat_two[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
+    assert flat_one["num_scenes_not_built"] == 1  # av2: 6 tracks, 5 agent slots
+
+
+def _flat(tree, prefix=""):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}/"))
+        else:
+            out[prefix + key] = value
+    return out
