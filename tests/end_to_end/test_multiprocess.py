@@ -36,6 +36,9 @@ TINY = [
     "--config.train.checkpoint_every=4",
     "--config.train.keep_checkpoints=5",
     "--config.train.num_eval_plot_scenes=1",
+    # The processes are under test, not the model: one layer compiles in half the time.
+    "--config.model.num_layers=1",
+    "--config.model.allow_unreachable=True",
 ]
 HEARTBEAT_S = 10
 
