@@ -33,8 +33,9 @@ def get_config() -> ml_collections.ConfigDict:
     # manifest); strict makes it an error.
     config.data.strict = False
     config.data.max_agents = 16
-    # At most this many prediction targets per scene (0: no bound; a scene with more is an
-    # error). With a bound the model computes what only the targets read at their rows only.
+    # At most this many prediction targets per training scene (0: no bound; a training scene
+    # with more is skipped and counted). With a bound the training step computes what only the
+    # targets read at their rows only; evaluation and prediction cover every target anyway.
     config.data.max_targets = 0
     config.data.max_lanes = 32
     config.data.max_signs = 8

@@ -45,7 +45,8 @@ class GraphConfig:
       max_targets: at most this many prediction targets per scene (0: up to ``max_agents``);
         a scene with more is an error. The model then computes what only the targets read
         at their rows only (``HDGT.max_targets``, which the run passes on); it changes no
-        graph.
+        graph. Runs set it for the training split only (``run_config.BOUNDED_SPLIT``): their
+        val / test graphs and predictions have every target.
       semantic_edges: True: the typed radius / topology edges (paper Sec. 4.1.3). False: the
         paper's fully connected ablation (Table "Semantic"), within the same slot caps: every
         edge type's candidate sources are all real nodes of its source type (no radius, no
