@@ -14,7 +14,6 @@ round-off of a few summation orders: 8 Adam steps of a tiny model stay within 1e
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -110,7 +109,8 @@ def _params(workdir: Path, step: int) -> np.ndarray:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, subprocess_env):
     base = tmp_path_factory.mktemp("multiprocess")
-    env = {**subprocess_env, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")}
+    # The README's commands as a user runs them: without the suite's XLA flags.
+    env = {k: v for k, v in subprocess_env.items() if k != "XLA_FLAGS"}
     out: dict = {"base": base}
     # 2 processes; process 1 is killed once the step-8 checkpoint is on disk.
     w = base / "two"
@@ -133,7 +133,7 @@ def runs(tmp_path_factory, subprocess_env):
     out["two"] = w
     # One process, 2 local devices, the same global batch.
     one = base / "one"
-    flags = f"{env['XLA_FLAGS']} --xla_force_host_platform_device_count=2".strip()
+    flags = "--xla_force_host_platform_device_count=2"  # the README's way to try 2 devices
     single = subprocess.run(
         [sys.executable, "train.py", f"--workdir={one}", *TINY],
         cwd=REPO,
