@@ -53,7 +53,8 @@ class ScenePrediction:
       timestamps: float64 [F]         seconds after the last observed step: (1..F) * dt.
       truncation: what graph building cut, per kind (``SceneGraph.num_truncated``: "agents",
         "lanes", "signs", one entry per edge type, "agents_unobserved"); all 0 when the
-        scene fit the run's padding. Scenes without targets are not built: empty.
+        scene fit the run's padding; for a scene predicted in parts (``target_parts``) the
+        most any part cut. Scenes without targets are not built: empty.
     """
 
     scene_id: str
@@ -357,8 +358,9 @@ def target_parts(scene: Scene, size: int) -> list[Scene]:
     """Copies of ``scene`` that each mark ``size`` of its targets (the last part the rest),
     in target order: together they mark every target once. Everything else is shared."""
     targets = np.flatnonzero(np.asarray(scene.agents.is_target))
+    size = max(int(size), 1)
     parts = []
-    for start in range(0, len(targets), max(int(size), 1)):
+    for start in range(0, len(targets), size):
         mask = np.zeros_like(np.asarray(scene.agents.is_target, bool))
         mask[targets[start : start + size]] = True
         parts.append(
