@@ -234,13 +234,13 @@ class Predictor:
             graphs += parts
             while len(graphs) >= self.batch_size:
                 # Dispatch first: the device runs this batch while the last one is read back.
-                dispatched = self._dispatch(graphs[: self.batch_size]), self.batch_size
+                dispatched = self._dispatch(graphs[: self.batch_size]), graphs[: self.batch_size]
                 graphs = graphs[self.batch_size :]
                 if pending is not None:
                     outputs.extend(_read_back(*pending))
                 pending = dispatched
                 yield from self._answer(waiting, outputs)
-        last = (self._dispatch(graphs), len(graphs)) if graphs else None
+        last = (self._dispatch(graphs), graphs) if graphs else None
         for item in (pending, last):
             if item is not None:
                 outputs.extend(_read_back(*item))
@@ -286,11 +286,7 @@ class Predictor:
         trajectories, probabilities, truncation = [], [], {}
         for graph, (pred, row) in zip(parts, rows, strict=True):
             slots = np.flatnonzero(graph.agent_is_target)
-            # The program predicts in the scene frame; its origin is added here, once.
-            world = pred.in_global_frame(
-                np.broadcast_to(graph.scene_origin, (len(pred.target_mask), 2))
-            )
-            trajectories.append(world.trajectories[row, slots])
+            trajectories.append(pred.trajectories[row, slots])  # global frame (_read_back)
             probabilities.append(np.asarray(pred.probabilities[row, slots], np.float32))
             for k, v in graph.num_truncated.items():
                 truncation[k] = max(truncation.get(k, 0), int(v))
@@ -379,10 +375,16 @@ def _as_padding(graph: SceneGraph) -> SceneGraph:
     )
 
 
-def _read_back(pred: Prediction, num_graphs: int) -> list[tuple[Prediction, int]]:
-    """(host batch, row) for the first ``num_graphs`` rows of a dispatched batch."""
+def _read_back(pred: Prediction, graphs: list[SceneGraph]) -> list[tuple[Prediction, int]]:
+    """(host batch in the global frame, row) for the rows of ``graphs`` in a dispatched
+    batch. The program predicts in the scene frame; each graph's origin is added here, once
+    per batch (the padding rows keep the first graph's)."""
     host = jax.device_get(pred)
-    return [(host, row) for row in range(num_graphs)]
+    origins = np.zeros((len(host.target_mask), 2), np.float64)
+    origins[:] = np.asarray(graphs[0].scene_origin, np.float64)
+    origins[: len(graphs)] = [np.asarray(g.scene_origin, np.float64) for g in graphs]
+    world = host.in_global_frame(origins)
+    return [(world, row) for row in range(len(graphs))]
 
 
 def _restore_params(predictor: Predictor, directory: str, checkpoint: str | int) -> tuple[Any, int]:
