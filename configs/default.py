@@ -28,7 +28,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_val_scenes = 128
     config.data.num_test_scenes = 128
     config.data.shard_size = 256  # scenes per cache shard
-    config.data.num_workers = 0  # processes that build the graphs (0: the main process)
+    # Processes that build the graphs: -1 is one per core on a machine with more than one (the
+    # main process on one core, or for a split of one shard); 0 is the main process.
+    config.data.num_workers = -1
     # A scene that cannot be read or built is reported and skipped (counted in the cache
     # manifest); strict makes it an error.
     config.data.strict = False

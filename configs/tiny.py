@@ -11,6 +11,8 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.num_val_scenes = 5
     config.data.num_test_scenes = 5
     config.data.shard_size = 4
+    # 12 scenes build in about a second here; worker processes would take longer to start.
+    config.data.num_workers = 0
     config.data.synthetic.max_agents = 8
     config.data.synthetic.max_targets = 2
     config.data.max_agents = 6

@@ -35,6 +35,7 @@ from hdgt_jax import metrics as metrics_lib
 from hdgt_jax.batch import Batch, Prediction
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding
+from hdgt_jax.data.cache import shards as cache_shards
 from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.data.datasets import registry
 from hdgt_jax.inference import make_predict_fn
@@ -425,7 +426,8 @@ def evaluate(
     host_batches = feeding.eval_batches(cached, batch_size)
     objects = None  # Waymo's overlap rate: every object of each scene, read again
     if bench is not None and hasattr(bench, "scene_objects"):
-        objects = SceneObjects(bench, source, cached, workers=int(config.data.num_workers))
+        workers = cache_shards.worker_count(int(config.data.num_workers))
+        objects = SceneObjects(bench, source, cached, workers=workers)
     with objects or contextlib.nullcontext():
         for batch in _device_batches(
             cached, batch_size, mesh, desc=f"eval {split}", progress=progress

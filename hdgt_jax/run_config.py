@@ -24,6 +24,7 @@ from hdgt_jax.batch import Batch
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding
 from hdgt_jax.data.cache import build as cache_build
+from hdgt_jax.data.cache import shards as cache_shards
 from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.data.datasets import base, registry
 from hdgt_jax.data.graph_config import GraphConfig
@@ -405,9 +406,13 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
         raise ValueError(
             f"data.dataset={data.dataset!r} is not a dataset; choose one of {datasets}"
         )
-    for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes", "num_workers"):
+    for name in ("num_train_scenes", "num_val_scenes", "num_test_scenes"):
         if data[name] < 0:
             raise ValueError(f"data.{name} must be >= 0, got {data[name]}")
+    if data.num_workers < cache_shards.AUTO_WORKERS:
+        raise ValueError(
+            f"data.num_workers must be >= 0, or -1 for one per core, got {data.num_workers}"
+        )
     if data.shard_size < 1:
         raise ValueError(f"data.shard_size must be >= 1, got {data.shard_size}")
     unknown = sorted(set(data.radius_buffer_m) - {t.name.lower() for t in AgentType})

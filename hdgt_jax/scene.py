@@ -10,6 +10,7 @@ Plain numpy, float64, variable sizes, global coordinates. Units: metres, seconds
 from __future__ import annotations
 
 import dataclasses
+import types
 from collections.abc import Mapping
 from typing import Any
 
@@ -187,9 +188,12 @@ def map_problem(scene: Scene, near_m: float = MAP_NEAR_LANE_M) -> str | None:
     if not scene.lanes:
         return f"{where} has no lanes (0 lane-agent edges): is it the scene's map?"
     xy = np.asarray(a.xy, np.float64)[targets, scene.current_step]  # [N, 2]
-    nearest = min(_distance_to_polyline(xy, lane.centerline).min() for lane in scene.lanes)
-    if nearest <= near_m:
-        return None
+    segments = _lane_segments(scene)
+    nearest = np.inf
+    for point in xy:  # one target near a lane settles it (the usual case): stop there
+        nearest = min(nearest, float(_distance_to_segments(point[None], *segments)[0]))
+        if nearest <= near_m:
+            return None
     points = np.concatenate([np.asarray(lane.centerline, np.float64) for lane in scene.lanes])
     lo, hi = points.min(axis=0), points.max(axis=0)
     return (
@@ -199,11 +203,24 @@ def map_problem(scene: Scene, near_m: float = MAP_NEAR_LANE_M) -> str | None:
     )
 
 
-def _distance_to_polyline(xy: np.ndarray, line: np.ndarray) -> np.ndarray:
-    """float64 [N]: each point's distance to the polyline ``line`` [P, 2]."""
-    line = np.asarray(line, np.float64)
-    start, seg = line[:-1], np.diff(line, axis=0)  # [S, 2]
-    length2 = np.maximum((seg**2).sum(-1), 1e-12)
+def _lane_segments(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every segment of the scene's lane centerlines: start [S, 2], direction [S, 2] and
+    squared length [S] (once per shared map)."""
+    hit = shared_map_memo(_LANE_SEGMENTS, scene.lanes, scene.signs)
+    if hit is not None:
+        return hit
+    lines = [np.asarray(lane.centerline, np.float64) for lane in scene.lanes]
+    start = np.concatenate([line[:-1] for line in lines])
+    seg = np.concatenate([np.diff(line, axis=0) for line in lines])
+    segments = (start, seg, np.maximum((seg**2).sum(-1), 1e-12))
+    remember_shared_map(_LANE_SEGMENTS, scene.lanes, scene.signs, (), segments)
+    return segments
+
+
+def _distance_to_segments(
+    xy: np.ndarray, start: np.ndarray, seg: np.ndarray, length2: np.ndarray
+) -> np.ndarray:
+    """float64 [N]: each point's distance to the nearest segment ``start + t * seg``."""
     rel = xy[:, None] - start[None]  # [N, S, 2]
     t = np.clip((rel * seg[None]).sum(-1) / length2, 0.0, 1.0)
     gap = rel - t[..., None] * seg[None]
@@ -270,8 +287,78 @@ def _validate_scene(scene: Scene) -> None:
         hint = f"; use 0 for unknown ({_REPAIR})"
         _check_valid_states(scene, name, getattr(a, name) < 0, "negative value", hint)
 
-    _validate_lanes(scene)
-    _validate_signs(scene)
+    key = (scene.num_history,)
+    if shared_map_memo(_CHECKED_MAPS, scene.lanes, scene.signs, key) is None:
+        _validate_lanes(scene)
+        _validate_signs(scene)
+        remember_shared_map(_CHECKED_MAPS, scene.lanes, scene.signs, key, True)
+
+
+# ----------------------------------------------------------------------------------------
+# One map, many scenes: per-map work done once
+# ----------------------------------------------------------------------------------------
+# A loader whose scenes share one map object (INTERACTION: every case of a scenario carries
+# the lanes and signs of the one parsed .osm file) would otherwise validate, repair and
+# measure the same ~1,000 lanes once per case. A memo keys its results by the identity of
+# the ``lanes`` and ``signs`` tuples and holds them, so the key cannot be reused by other
+# objects; it remembers a map only when every array in it is read-only (the loader marks
+# them, ``freeze_map``), so that nothing can change the map after its check. Other maps
+# (one per Waymo or Argoverse 2 scenario) are simply checked every time.
+_SHARED_MAPS_KEPT = 4
+
+
+def freeze_map(lanes: tuple[Lane, ...], signs: tuple[Sign, ...]) -> None:
+    """Marks the map's arrays read-only, so that a memo may trust a check of it."""
+    for lane in lanes:
+        for value in (lane.centerline, lane.light):
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+    for sign in signs:
+        if isinstance(sign.points, np.ndarray):
+            sign.points.flags.writeable = False
+
+
+def _read_only(value) -> bool:
+    return isinstance(value, np.ndarray) and not value.flags.writeable
+
+
+def _is_frozen(lanes, signs) -> bool:
+    """Nothing in the map can change: tuples, read-only arrays, no mutable mapping."""
+    if not (isinstance(lanes, tuple) and isinstance(signs, tuple)):
+        return False
+    for lane in lanes:
+        if not _read_only(lane.centerline) or not (lane.light is None or _read_only(lane.light)):
+            return False
+        containers = (lane.left, lane.right, lane.prev, lane.next)
+        if not all(isinstance(c, tuple) for c in containers + (lane.left_boundary,)):
+            return False
+        if not isinstance(lane.right_boundary, tuple) or (
+            lane.neighbor_spans and not isinstance(lane.neighbor_spans, types.MappingProxyType)
+        ):
+            return False
+    return all(_read_only(sign.points) for sign in signs)
+
+
+def shared_map_memo(memo: dict, lanes, signs, key: tuple = ()) -> Any:
+    """What ``remember_shared_map`` stored for these very ``lanes`` / ``signs`` objects and
+    ``key``, or None."""
+    hit = memo.get((id(lanes), id(signs), *key))
+    if hit is None or hit[0] is not lanes or hit[1] is not signs:
+        return None
+    return hit[2]
+
+
+def remember_shared_map(memo: dict, lanes, signs, key: tuple, value: Any) -> None:
+    """Stores ``value`` for a read-only map (``freeze_map``); other maps are not kept."""
+    if not (lanes or signs) or not _is_frozen(lanes, signs):
+        return
+    memo[(id(lanes), id(signs), *key)] = (lanes, signs, value)
+    while len(memo) > _SHARED_MAPS_KEPT:
+        del memo[next(iter(memo))]
+
+
+_CHECKED_MAPS: dict = {}  # maps that passed ``_validate_lanes`` / ``_validate_signs``
+_LANE_SEGMENTS: dict = {}  # maps -> ``_lane_segments``
 
 
 # Where validation errors on degenerate geometry point: the loaders' repair pass.

@@ -6,12 +6,13 @@ r"""Preprocesses dataset splits into the graph cache ahead of training.
 The cache goes where training will look for it: ``config.data.cache_dir``, else
 ``WORKDIR/cache``. Without ``--split`` every split of the dataset is prepared (train, val,
 test). The shards are built by a pool of ``--num-workers`` processes (default
-``config.data.num_workers``), or with ``--runner beam`` as an Apache Beam pipeline whose
-options are ``--beam-args`` (one string, e.g. ``"--runner=DataflowRunner --project=P
---region=R --temp_location=gs://B/tmp"``; default the DirectRunner); both write the same
-shards and manifest. Prints, per split, the scenes kept and skipped, the agents and targets
-in the graphs, the tracks the loader dropped, the degenerate geometry it repaired
-(``data/repair.py``), what the padding truncated per kind and how much of it the split uses.
+``config.data.num_workers``: one per core on a machine with several), or with ``--runner
+beam`` as an Apache Beam pipeline whose options are ``--beam-args`` (one string, e.g.
+``"--runner=DataflowRunner --project=P --region=R --temp_location=gs://B/tmp"``; default the
+DirectRunner); both write the same shards and manifest. Prints, per split, the scenes kept
+and skipped, the agents and targets in the graphs, the tracks the loader dropped, the
+degenerate geometry it repaired (``data/repair.py``), what the padding truncated per kind and
+how much of it the split uses.
 """
 
 from __future__ import annotations
@@ -32,7 +33,10 @@ _SPLIT = flags.DEFINE_multi_enum(
 )
 _WORKDIR = flags.DEFINE_string("workdir", "", "Run directory (cache in WORKDIR/cache).")
 _NUM_WORKERS = flags.DEFINE_integer(
-    "num-workers", -1, "Processes that build the shards (default: config.data.num_workers)."
+    "num-workers",
+    None,
+    "Processes that build the shards (default: config.data.num_workers; -1: one per core "
+    "where there are several, 0: this process).",
 )
 _RUNNER = flags.DEFINE_enum(
     "runner", "local", ["local", "beam"], "local: this machine; beam: an Apache Beam pipeline."
@@ -49,13 +53,14 @@ def prepare(
     splits: list[str],
     *,
     progress: bool = True,
-    num_workers: int = -1,
+    num_workers: int | None = None,
     runner: str = "local",
     beam_args: Sequence[str] = (),
 ) -> list[dict]:
     """Builds (or reuses) the cache of each split; returns one summary dict per split.
 
-    ``num_workers`` < 0 takes ``config.data.num_workers``; ``runner`` / ``beam_args`` as in
+    ``num_workers`` None takes ``config.data.num_workers`` (-1: one process per core where
+    there are several, ``cache.shards.worker_count``); ``runner`` / ``beam_args`` as in
     ``cache.build.preprocess``. The summary comes from the manifest (no scene is read).
     """
     if not (config.data.cache_dir or workdir):
@@ -67,7 +72,7 @@ def prepare(
             workdir,
             split,
             progress=progress,
-            num_workers=None if num_workers < 0 else num_workers,
+            num_workers=num_workers,
             runner=runner,
             beam_args=beam_args,
         )

@@ -28,49 +28,29 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from hdgt_jax.scene import Lane, Scene, num_distinct_points
+from hdgt_jax.scene import (
+    Lane,
+    Scene,
+    Sign,
+    num_distinct_points,
+    remember_shared_map,
+    shared_map_memo,
+)
 
 _RELATIONS = ("left", "right", "prev", "next")
 
 
 def repair_scene(scene: Scene) -> Scene:
     """The scene with the degenerate geometry above repaired; counts in meta["repaired"]."""
-    counts: dict[str, int] = {}
-
-    def count(reason: str, n: int = 1) -> None:
-        if n:
-            counts[reason] = counts.get(reason, 0) + int(n)
-
-    zero = {lane.id for lane in scene.lanes if is_zero_length(lane.centerline)}
-    count("zero_length_lane", len(zero))
-    lanes = []
-    for lane in scene.lanes:
-        if lane.id in zero:
-            continue
-        changes = {}
-        for rel in _RELATIONS:
-            ids = getattr(lane, rel)
-            kept = tuple(i for i in ids if i != lane.id and i not in zero)
-            count("self_relation", sum(i == lane.id for i in ids))
-            if kept != tuple(ids):
-                changes[rel] = kept
-        if changes and lane.neighbor_spans:
-            changes["neighbor_spans"] = {
-                k: v for k, v in lane.neighbor_spans.items() if k != lane.id and k not in zero
-            }
-        lanes.append(dataclasses.replace(lane, **changes) if changes else lane)
-    lanes, added = complete_topology(lanes)
-    signs = tuple(
-        s for s in scene.signs if not (s.is_polygon and num_distinct_points(s.points) < 3)
-    )
-    count("degenerate_polygon", len(scene.signs) - len(signs))
+    lanes, signs, map_counts, added = repair_map(scene.lanes, scene.signs)
+    counts = dict(map_counts)
     agents = scene.agents
     sizes = {}
     for name in ("length", "width"):
         values = np.asarray(getattr(agents, name))
         negative = agents.valid & (values < 0)
-        count("negative_size", int(negative.sum()))
         if negative.any():
+            counts["negative_size"] = int(negative.sum())
             sizes[name] = np.where(negative, 0.0, values)
     if not counts and not any(added.values()):
         return scene
@@ -85,10 +65,59 @@ def repair_scene(scene: Scene) -> Scene:
     return dataclasses.replace(
         scene,
         agents=dataclasses.replace(agents, **sizes) if sizes else agents,
-        lanes=tuple(lanes),
+        lanes=lanes,
         signs=signs,
         meta=meta,
     )
+
+
+def repair_map(
+    lanes: Sequence[Lane], signs: Sequence[Sign]
+) -> tuple[Sequence[Lane], Sequence[Sign], dict[str, int], dict[str, int]]:
+    """The map part of ``repair_scene``: (lanes, signs, {reason: count} of the repairs, links
+    added per relation). Nothing to repair returns the same ``lanes`` and ``signs`` objects.
+
+    A read-only map shared by many scenes (``scene.freeze_map``, e.g. an INTERACTION
+    scenario's) is repaired once: the same objects come back for every scene of it."""
+    hit = shared_map_memo(_REPAIRED_MAPS, lanes, signs)
+    if hit is not None:
+        return hit
+    counts: dict[str, int] = {}
+
+    def count(reason: str, n: int = 1) -> None:
+        if n:
+            counts[reason] = counts.get(reason, 0) + int(n)
+
+    zero = {lane.id for lane in lanes if is_zero_length(lane.centerline)}
+    count("zero_length_lane", len(zero))
+    kept_lanes = []
+    for lane in lanes:
+        if lane.id in zero:
+            continue
+        changes = {}
+        for rel in _RELATIONS:
+            ids = getattr(lane, rel)
+            kept = tuple(i for i in ids if i != lane.id and i not in zero)
+            count("self_relation", sum(i == lane.id for i in ids))
+            if kept != tuple(ids):
+                changes[rel] = kept
+        if changes and lane.neighbor_spans:
+            changes["neighbor_spans"] = {
+                k: v for k, v in lane.neighbor_spans.items() if k != lane.id and k not in zero
+            }
+        kept_lanes.append(dataclasses.replace(lane, **changes) if changes else lane)
+    kept_lanes, added = complete_topology(kept_lanes)
+    kept_signs = tuple(s for s in signs if not (s.is_polygon and num_distinct_points(s.points) < 3))
+    count("degenerate_polygon", len(signs) - len(kept_signs))
+    if counts or any(added.values()):
+        result = (tuple(kept_lanes), kept_signs, counts, added)
+    else:
+        result = (lanes, signs, counts, added)
+    remember_shared_map(_REPAIRED_MAPS, lanes, signs, (), result)
+    return result
+
+
+_REPAIRED_MAPS: dict = {}  # read-only maps shared by scenes -> repair_map's result
 
 
 # relation -> (its reverse, the name the added links are counted under)

@@ -23,6 +23,7 @@ from hdgt_jax.data import graph as graph_lib
 from hdgt_jax.data.cache import build as cache_build
 from hdgt_jax.data.cache import records
 from hdgt_jax.data.cache import records as cache_format
+from hdgt_jax.data.cache import shards as cache_shards
 from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.data.datasets import registry
 from hdgt_jax.data.graph import build_graph
@@ -431,9 +432,13 @@ class FlakySource(RandomSource):
         return super().__getitem__(index)
 
 
-@pytest.mark.parametrize("num_workers", [0, 2])
-def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_path, num_workers):
+@pytest.mark.parametrize("num_workers", [0, cache_shards.AUTO_WORKERS])
+def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(
+    cached, tmp_path, num_workers, monkeypatch
+):
     split, _, _ = cached
+    # The default (-1) on a machine of two cores: two worker processes.
+    monkeypatch.setattr(cache_shards, "available_cores", lambda: 2)
     messages = []
     flaky = FlakySource(7, counter=str(tmp_path / "count"))
     again = cache_build.preprocess(
@@ -447,6 +452,8 @@ def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_
         log=messages.append,
     )
     assert any("shard 1 (scenes 3-5) failed (OSError: file server lost" in m for m in messages)
+    pooled = "building 3 shards in 2 worker processes" in messages
+    assert pooled == (num_workers == cache_shards.AUTO_WORKERS), messages
     assert again.scene_ids == split.scene_ids and again.truncation == split.truncation
     assert not again.failed
     jax.tree.map(np.testing.assert_array_equal, dict(again.arrays), dict(split.arrays))
@@ -455,6 +462,21 @@ def test_a_failed_shard_is_retried_and_workers_build_the_same_cache(cached, tmp_
         with open(os.path.join(directory, cache_store.MANIFEST)) as f:
             shards.append(json.load(f)["shards"])
     assert shards[0] == shards[1]  # the same bytes, wherever and however often built
+
+
+def test_the_default_worker_count_is_one_per_core_where_there_are_several(monkeypatch):
+    count = cache_shards.worker_count
+    auto = cache_shards.AUTO_WORKERS
+    monkeypatch.setattr(cache_shards, "available_cores", lambda: 2)
+    assert [count(auto, n) for n in (None, 1, 2, 3)] == [2, 0, 2, 2]
+    monkeypatch.setattr(cache_shards, "available_cores", lambda: 8)
+    assert [count(auto, n) for n in (None, 3, 20)] == [8, 3, 8]
+    monkeypatch.setattr(cache_shards, "available_cores", lambda: 1)
+    assert [count(auto, n) for n in (None, 5)] == [0, 0]
+    # An explicit count is kept, up to the number of units.
+    assert [count(0, 5), count(1, 5), count(4, 2), count(3)] == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="num_workers must be >= -1"):
+        count(-2, 5)
 
 
 def test_a_shard_that_keeps_failing_is_named(tmp_path):

@@ -9,7 +9,7 @@ from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.data.repair import repair_scene
 from hdgt_jax.enums import SignType
-from hdgt_jax.scene import Lane, Sign
+from hdgt_jax.scene import Lane, Sign, freeze_map
 from tests.scene_factory import random_scene
 
 CFG = GraphConfig(num_history=10, num_future=30)
@@ -148,3 +148,80 @@ def test_dropped_lanes_leave_no_neighbour_span():
     fixed = repair_scene(scene).validate()
     assert [lane.id for lane in fixed.lanes] == [1]
     assert fixed.lanes[0].left == () and dict(fixed.lanes[0].neighbor_spans) == {}
+
+
+def _shared_map(scene):
+    """The scene with its map as an INTERACTION scenario's: tuples of read-only arrays."""
+    lanes, signs = tuple(scene.lanes), tuple(scene.signs)
+    freeze_map(lanes, signs)
+    return dataclasses.replace(scene, lanes=lanes, signs=signs)
+
+
+def test_a_read_only_map_shared_by_scenes_is_checked_and_repaired_once(monkeypatch):
+    """An INTERACTION scenario's cases carry one map object (``lanelet_map.load_map``):
+    its validation and repair run once, and every case gets the same repaired objects and
+    the same counts. A map whose arrays may change is checked every time."""
+    import hdgt_jax.scene as scene_lib
+
+    calls = []
+    check = scene_lib._validate_lanes
+    monkeypatch.setattr(scene_lib, "_validate_lanes", lambda s: (calls.append(1), check(s)))
+    shared = _shared_map(_degenerate(random_scene(2)))
+    first = repair_scene(shared)
+    # Another case of the scenario: other agents, the same map objects.
+    other = dataclasses.replace(random_scene(3), lanes=shared.lanes, signs=shared.signs)
+    second = repair_scene(other)
+    assert second.lanes is first.lanes and second.signs is first.signs
+    assert second.meta["repaired"] == {k: v for k, v in first.meta["repaired"].items()
+                                       if k != "negative_size"}  # fmt: skip
+    for case in (first, second, first):
+        case.validate()
+    assert len(calls) == 1
+    # Writable arrays: nothing is remembered.
+    plain = dataclasses.replace(first, lanes=list(first.lanes))
+    plain.validate()
+    plain.validate()
+    assert len(calls) == 3
+    # A map that fails is never remembered: every scene with it fails.
+    bad = _shared_map(random_scene(4))
+    lane = bad.lanes[0]
+    looped = dataclasses.replace(lane, next=(lane.id,))
+    bad = dataclasses.replace(bad, lanes=(looped, *bad.lanes[1:]))
+    for _ in range(2):
+        with pytest.raises(ValueError, match="the lane names itself"):
+            bad.validate()
+
+
+def test_the_map_check_names_the_nearest_lane_whichever_target_is_near():
+    """``map_problem`` stops at the first target near a lane; with none near it reports
+    the nearest distance over all targets and lanes."""
+    from hdgt_jax.scene import map_problem
+
+    scene = _shared_map(random_scene(5))
+    scene = dataclasses.replace(scene, meta={**scene.meta, "map_file": "m.osm"})
+    a, now = scene.agents, scene.current_step
+    targets = np.flatnonzero(a.is_target & a.valid[:, now])
+    assert len(targets) >= 2
+
+    def with_xy(xy):
+        return dataclasses.replace(scene, agents=dataclasses.replace(a, xy=xy))
+
+    far = np.asarray(a.xy).copy()
+    far[targets] += 1e4
+    # Only the last target is on a lane: no problem.
+    one_near = far.copy()
+    one_near[targets[-1], now] = scene.lanes[0].centerline[1]
+    assert map_problem(with_xy(one_near)) is None
+    problem = map_problem(with_xy(far))
+    assert problem and "no target lies within 20 m of a lane" in problem
+
+    def to_segments(p, line):  # the distance to a polyline, segment by segment
+        best = np.inf
+        for start, end in zip(line[:-1], line[1:], strict=True):
+            d = end - start
+            t = np.clip(np.dot(p - start, d) / max(np.dot(d, d), 1e-12), 0.0, 1.0)
+            best = min(best, float(np.linalg.norm(p - start - t * d)))
+        return best
+
+    want = min(to_segments(far[i, now], lane.centerline) for i in targets for lane in scene.lanes)
+    assert f"(nearest {want:.0f} m;" in problem

@@ -154,6 +154,36 @@ def _merge_coverage(into: dict[str, dict[str, int]], part: Mapping[str, Mapping[
                 into[kind][name] = max(into[kind][name], values[name])
 
 
+AUTO_WORKERS = -1  # ``data.num_workers``'s default: one process per core, when there are several
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the OS reports one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def worker_count(requested: int, num_tasks: int | None = None) -> int:
+    """The worker processes to build ``num_tasks`` units of work with (0: this process).
+
+    ``requested`` >= 0 is taken as it is (capped at ``num_tasks``: an idle worker costs its
+    start); ``AUTO_WORKERS`` (-1) is one process per available core on a machine with more
+    than one, and this process where a single unit or a single core leaves nothing to run
+    beside it (a pool would only add the workers' start-up).
+    """
+    if requested < AUTO_WORKERS:
+        raise ValueError(f"num_workers must be >= -1 (-1: one per core), got {requested}")
+    if requested == AUTO_WORKERS:
+        cores = available_cores()
+        count = cores if cores > 1 else 0
+        if num_tasks is not None:
+            count = min(count, num_tasks)
+        return 0 if count == 1 else count
+    return requested if num_tasks is None else min(requested, num_tasks)
+
+
 def run_shards(
     source: SceneSource,
     graph_cfg: GraphConfig,
@@ -166,7 +196,8 @@ def run_shards(
     log: Callable[[str], None] = print,
     done: Callable[[ShardTask], None] = lambda task: None,
 ) -> list[dict[str, Any]]:
-    """Runs ``build_shard`` for every task, here (``num_workers`` 0) or in a process pool.
+    """Runs ``build_shard`` for every task, here (``num_workers`` 0) or in a process pool
+    (``num_workers`` as ``worker_count`` resolves it: -1 is one worker per core).
 
     A task that raises anything but ``ValueError`` (the data's own errors, which a retry
     would repeat) is retried up to ``retries`` times, each failure logged; then a
@@ -187,6 +218,7 @@ def run_shards(
         log(f"{what} failed ({type(error).__name__}: {_first_line(error)}); retrying")
 
     summaries = {}
+    num_workers = worker_count(num_workers, len(tasks))
     if num_workers <= 0:
         for task in tasks:
             while task.index not in summaries:
@@ -198,6 +230,7 @@ def run_shards(
                     failed(task, e)
             done(task)
         return [summaries[t.index] for t in tasks]
+    log(f"building {len(tasks)} shards in {num_workers} worker processes")
     # Spawned, not forked: the parent runs JAX's threads, which a fork would copy mid-flight.
     make_pool = functools.partial(
         concurrent.futures.ProcessPoolExecutor,

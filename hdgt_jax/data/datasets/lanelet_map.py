@@ -106,7 +106,7 @@ import numpy as np
 
 from hdgt_jax.data.polylines import arc_length, interpolate_at
 from hdgt_jax.enums import BoundaryType, LaneType, SignType
-from hdgt_jax.scene import Lane, Sign
+from hdgt_jax.scene import Lane, Sign, freeze_map
 
 LANE_TYPES = {
     "highway": LaneType.FREEWAY,
@@ -249,6 +249,9 @@ def _load_map_cached(path: str, size: int, mtime_ns: int) -> MapData | str:
     rules = _regulatory_elements(lmap, dropped, used)
     lanes, crosswalks = _lanes(lmap, rules, dropped, used)
     signs = _signs(lmap, crosswalks, rules.stops, dropped, used)
+    # Every case of the scenario shares these objects: read-only, so that their repair and
+    # validation are done once (``scene.freeze_map``).
+    freeze_map(lanes, signs)
     return MapData(lanes=lanes, signs=signs, dropped=dropped, used=used)
 
 
