@@ -258,26 +258,37 @@ def _load_map_cached(path: str, size: int, mtime_ns: int) -> MapData | str:
 def _bad_coordinate(path: str) -> str | None:
     """The error of the first node whose ``lat`` / ``lon`` is not a finite number (lanelet2
     reads such a value as 0: the node would jump to the projection's origin), else None.
-    A file that is not XML is left to lanelet2's own error."""
+    A file that is not XML is left to lanelet2's own error. (expat's start-tag callbacks:
+    a third of the time of ``ElementTree.iterparse``, which builds every element.)"""
     import math
-    import xml.etree.ElementTree as ET
+    import xml.parsers.expat
 
+    class Found(Exception):
+        pass
+
+    def start(tag: str, attributes: dict[str, str]) -> None:
+        if tag != "node":
+            return
+        for field in ("lat", "lon"):
+            value = attributes.get(field)
+            try:
+                ok = value is not None and math.isfinite(float(value))
+            except ValueError:
+                ok = False
+            if not ok:
+                raise Found(
+                    f"{path}: node {attributes.get('id')}: field {field!r}: {value!r} is "
+                    "not a number; fix the OSM file"
+                )
+
+    parser = xml.parsers.expat.ParserCreate()
+    parser.StartElementHandler = start
     try:
-        for _, element in ET.iterparse(path):
-            if element.tag == "node":
-                for field in ("lat", "lon"):
-                    value = element.get(field)
-                    try:
-                        ok = value is not None and math.isfinite(float(value))
-                    except ValueError:
-                        ok = False
-                    if not ok:
-                        return (
-                            f"{path}: node {element.get('id')}: field {field!r}: {value!r} is "
-                            "not a number; fix the OSM file"
-                        )
-            element.clear()
-    except ET.ParseError:
+        with open(path, "rb") as f:
+            parser.ParseFile(f)
+    except Found as e:
+        return str(e)
+    except xml.parsers.expat.ExpatError:
         return None
     return None
 
