@@ -322,7 +322,7 @@ def _read_only(value) -> bool:
     return isinstance(value, np.ndarray) and not value.flags.writeable
 
 
-def _is_frozen(lanes, signs) -> bool:
+def is_frozen_map(lanes, signs) -> bool:
     """Nothing in the map can change: tuples, read-only arrays, no mutable mapping."""
     if not (isinstance(lanes, tuple) and isinstance(signs, tuple)):
         return False
@@ -350,7 +350,7 @@ def shared_map_memo(memo: dict, lanes, signs, key: tuple = ()) -> Any:
 
 def remember_shared_map(memo: dict, lanes, signs, key: tuple, value: Any) -> None:
     """Stores ``value`` for a read-only map (``freeze_map``); other maps are not kept."""
-    if not (lanes or signs) or not _is_frozen(lanes, signs):
+    if not (lanes or signs) or not is_frozen_map(lanes, signs):
         return
     memo[(id(lanes), id(signs), *key)] = (lanes, signs, value)
     while len(memo) > _SHARED_MAPS_KEPT:

@@ -40,7 +40,7 @@ from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.enums import AGENT_FEATURES, EDGE_TYPES, EdgeType
 from hdgt_jax.ops import geometry
-from hdgt_jax.scene import Scene
+from hdgt_jax.scene import Scene, is_frozen_map, remember_shared_map, shared_map_memo
 
 # Distances are rounded to this many metres before ordering, so that a rigidly transformed
 # copy of a scene (float round-off) orders equidistant candidates the same way.
@@ -67,8 +67,8 @@ def build_graph(
     origin = scene_origin(scene)
     scene = _shifted(scene, -origin)
     agents = _agent_nodes(scene, cfg)
-    lanes = _lane_nodes(scene, cfg, -origin)
-    signs = _sign_nodes(scene, cfg, -origin)
+    lanes = _map_nodes(scene, cfg, -origin, "lane")
+    signs = _map_nodes(scene, cfg, -origin, "sign")
     truncated = {"agents_unobserved": agents.pop("unobserved")}
     num_targets = int(agents["is_target"].sum())
     if cfg.max_targets and num_targets > cfg.max_targets:
@@ -110,8 +110,8 @@ def scene_origin(scene: Scene) -> np.ndarray:
 
 
 def _shifted(scene: Scene, offset: np.ndarray) -> Scene:
-    """The scene's agents translated by ``offset`` [2] (float64). Lanes and signs are
-    translated by ``_lane_nodes`` / ``_sign_nodes`` as they gather their points."""
+    """The scene's agents translated by ``offset`` [2] (float64). The lane and sign nodes
+    are built in the map's frame and translated by ``_map_nodes``."""
     return dataclasses.replace(
         scene,
         agents=dataclasses.replace(
@@ -247,11 +247,35 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
     }
 
 
-def _lane_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
-    """Splits the lanes (translated by ``offset``) into pieces, all lanes at once, and maps
-    their topology onto the pieces."""
+def _map_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray, kind: str) -> dict:
+    """The lane (``kind`` "lane") or sign nodes of the scene's map, translated by ``offset``.
+
+    They are built in the map's own frame and then translated (the points are in each
+    piece's frame, which a translation does not change): a map that many scenes share
+    (``scene.freeze_map``: an INTERACTION scenario's cases) is split and resampled once."""
+    key = (kind, cfg.lane_split_m, cfg.lane_points, cfg.sign_points, scene.num_history)
+    nodes = shared_map_memo(_MAP_NODES, scene.lanes, scene.signs, key)
+    if nodes is None:
+        build = _lane_nodes if kind == "lane" else _sign_nodes
+        nodes = build(scene, cfg)
+        if is_frozen_map(scene.lanes, scene.signs):
+            for value in (*nodes.values(), *nodes.get("adjacency", {}).values()):
+                if isinstance(value, np.ndarray):
+                    value.flags.writeable = False
+        remember_shared_map(_MAP_NODES, scene.lanes, scene.signs, key, nodes)
+    ref = nodes["ref"].copy()
+    ref[:, :2] += offset
+    return {**nodes, "ref": ref}
+
+
+_MAP_NODES: dict = {}  # shared read-only maps -> ``_lane_nodes`` / ``_sign_nodes``
+
+
+def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    """Splits the lanes into pieces, all lanes at once, and maps their topology onto the
+    pieces (map frame)."""
     lanes = scene.lanes
-    lines = pl.batch([lane.centerline for lane in lanes], offset)
+    lines = pl.batch([lane.centerline for lane in lanes])
     pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.lane_points)
     n = len(pieces.owner)
     first = pieces.first_piece
@@ -383,20 +407,16 @@ def _overlapping_pieces(
     return piece[e][overlap], near[overlap]
 
 
-def _sign_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
-    """Sign nodes (translated by ``offset``): a polygon is one node, a polyline is split like
-    a lane; nodes in sign order."""
+def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
+    """Sign nodes (map frame): a polygon is one node, a polyline is split like a lane; nodes
+    in sign order."""
     signs = scene.signs
     flags = [sign.is_polygon for sign in signs]
     is_polygon = np.array(flags, bool).reshape(-1)
     polygons = [
-        np.asarray(sign.points, np.float64) + offset
-        for sign, flag in zip(signs, flags, strict=True)
-        if flag
+        np.asarray(sign.points, np.float64) for sign, flag in zip(signs, flags, strict=True) if flag
     ]
-    lines = pl.batch(
-        [sign.points for sign, flag in zip(signs, flags, strict=True) if not flag], offset
-    )
+    lines = pl.batch([sign.points for sign, flag in zip(signs, flags, strict=True) if not flag])
     pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.sign_points)
     nodes = np.ones(len(signs), np.int64)
     nodes[~is_polygon] = pieces.num_pieces

@@ -225,3 +225,37 @@ def test_the_map_check_names_the_nearest_lane_whichever_target_is_near():
 
     want = min(to_segments(far[i, now], lane.centerline) for i in targets for lane in scene.lanes)
     assert f"(nearest {want:.0f} m;" in problem
+
+
+def test_a_shared_map_is_split_into_nodes_once_and_every_scene_gets_its_own_frame(monkeypatch):
+    """Graphs of scenes that share one read-only map equal those built from a private copy
+    of it, array for array, while the map's lanes are split and resampled once."""
+    from hdgt_jax.data import graph as graph_lib
+
+    calls = []
+    build = graph_lib._lane_nodes
+    monkeypatch.setattr(graph_lib, "_lane_nodes", lambda *a: (calls.append(1), build(*a))[1])
+    shared = _shared_map(random_scene(6))
+    scenes = [shared] + [
+        dataclasses.replace(random_scene(seed), lanes=shared.lanes, signs=shared.signs)
+        for seed in (7, 8)
+    ]
+    graphs = [build_graph(s, CFG) for s in scenes]
+    assert len(calls) == 1
+    for scene, graph in zip(scenes, graphs, strict=True):
+        private = dataclasses.replace(
+            scene,
+            lanes=[dataclasses.replace(x, centerline=x.centerline.copy()) for x in scene.lanes],
+            signs=[dataclasses.replace(x, points=x.points.copy()) for x in scene.signs],
+        )
+        want = build_graph(private, CFG)
+        for name, got in graph_lib.graph_summary(graph).items():
+            assert got == graph_lib.graph_summary(want)[name], name
+        for field in ("lane_points", "lane_ref", "sign_points", "sign_ref", "lane_type"):
+            np.testing.assert_array_equal(getattr(graph, field), getattr(want, field), field)
+        for name, es in graph.edges.items():
+            np.testing.assert_array_equal(es.src, want.edges[name].src, name)
+            np.testing.assert_array_equal(es.pose, want.edges[name].pose, name)
+    assert len(calls) == 1 + len(scenes)  # the private copies are never remembered
+    # Each scene is centred on its own origin, so the shared lane nodes move with it.
+    assert not np.array_equal(graphs[0].lane_ref, graphs[1].lane_ref)

@@ -31,7 +31,9 @@ if TYPE_CHECKING:
 # right lane edges stay inside the stretch the map states; topology completed both ways.
 # 9: agent_id is int64 (track ids beyond int32 stay exact). 10: the manifest counts the
 # scenes whose map seems not to be theirs (``map_problems``); caches built before did not check.
-CACHE_FORMAT_VERSION = 10
+# 11: lane and sign nodes are built in the map's frame and then translated into the scene's
+# (``graph._map_nodes``: once per shared map), which rounds differently in the last bits.
+CACHE_FORMAT_VERSION = 11
 MANIFEST = "manifest.json"
 
 
