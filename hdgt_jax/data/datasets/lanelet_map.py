@@ -444,19 +444,37 @@ def _graph_relations(graph, ll) -> dict[str, list[int]]:
     return {k: [int(x.id) for x in v] for k, v in relations.items()}
 
 
-def _topology(lmap, lane_lanelets: list, used: dict[str, int]) -> dict[int, dict[str, set]]:
+def _topology(
+    lmap, lane_lanelets: list, used: dict[str, int], every_graph: bool = False
+) -> dict[int, dict[str, set]]:
     """{lanelet id: {relation: ids}}: the union over the ROUTING_PARTICIPANTS graphs. Counts
-    per participant the links between lanes that its graph gave first."""
+    per participant the links between lanes that its graph gave first.
+
+    Among the vehicle kinds (``Vehicle...``) lanelet2's rules differ only in which lanelets
+    and areas, in either direction, a kind may pass (lane changes follow the boundary
+    lines alike for every vehicle): a kind that may pass exactly what an earlier kind
+    passes has that kind's routing graph, which adds no link, so it is not built (a graph
+    takes about 0.3 s for 1,000 lanelets). ``every_graph`` builds them all (tests)."""
     import lanelet2
     from lanelet2.traffic_rules import Locations, Participants
 
     lane_ids = {int(ll.id) for ll in lane_lanelets}
     links = {i: {"next": set(), "prev": set(), "left": set(), "right": set()} for i in lane_ids}
+    passable: set[tuple[bool, ...]] = set()  # of the vehicle kinds whose graph was built
     for name in ROUTING_PARTICIPANTS:
         participant = getattr(Participants, name)
         rules = lanelet2.traffic_rules.create(Locations.Germany, participant)
         if not any(rules.canPass(ll) for ll in lane_lanelets):
             continue
+        if name.startswith("Vehicle") and not every_graph:
+            signature = (
+                *(rules.canPass(ll) for ll in lmap.laneletLayer),
+                *(rules.canPass(ll.invert()) for ll in lmap.laneletLayer),
+                *(rules.canPass(area) for area in lmap.areaLayer),
+            )
+            if signature in passable:
+                continue
+            passable.add(signature)
         graph = lanelet2.routing.RoutingGraph(lmap, rules)
         new = 0
         for ll in lane_lanelets:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
+import re
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -354,3 +355,35 @@ def test_fixture_bike_lanes_are_linked():
     assert relations == 80 + 92
     scene = dataclasses.replace(random_scene(0), lanes=av2.lanes, signs=av2.signs)
     scene.validate()
+
+
+@pytest.mark.parametrize("emergency_lane", [False, True])
+def test_vehicle_kinds_that_pass_the_same_lanelets_share_one_routing_graph(
+    tmp_path, monkeypatch, emergency_lane
+):
+    """The topology from one routing graph per distinct set of passable lanelets equals the
+    union over every participant's graph, and so do the per-participant link counts. With
+    one lanelet made an emergency lane, the emergency vehicles pass what the others do not:
+    their graph is built too."""
+    from lanelet2.projection import UtmProjector
+
+    text = TEST_OSM.read_text()
+    if emergency_lane:
+        text, n = re.subn(r'(<tag k="subtype" v=")road(")', r"\1emergency_lane\2", text, count=1)
+        assert n == 1
+    path = tmp_path / "map.osm"
+    path.write_text(text)
+    lmap, _ = lanelet2.io.loadRobust(str(path), UtmProjector(lanelet2.io.Origin(0.0, 0.0)))
+    lanes = [ll for ll in lmap.laneletLayer if ll.attributes["subtype"] != "crosswalk"]
+    built = []
+    graph = lanelet2.routing.RoutingGraph
+    monkeypatch.setattr(
+        lanelet2.routing, "RoutingGraph", lambda *a: (built.append(1), graph(*a))[1]
+    )
+    used, used_all = {}, {}
+    links = lanelet_map._topology(lmap, lanes, used)
+    shared = len(built)
+    assert links == lanelet_map._topology(lmap, lanes, used_all, every_graph=True)
+    assert used == used_all
+    assert shared == (3 if emergency_lane else 2)  # vehicles (and emergency ones), bicycles
+    assert len(built) - shared == len(lanelet_map.ROUTING_PARTICIPANTS)
