@@ -250,32 +250,38 @@ def _agent_nodes(scene: Scene, cfg: GraphConfig) -> dict:
 def _map_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray, kind: str) -> dict:
     """The lane (``kind`` "lane") or sign nodes of the scene's map, translated by ``offset``.
 
-    They are built in the map's own frame and then translated (the points are in each
-    piece's frame, which a translation does not change): a map that many scenes share
+    They are built in a frame of the map's own, centred on its first point to the metre
+    (exact for points within a factor 2 of it, so the geometry is as precise as in the
+    scene's frame, whatever the map's coordinates), and then translated (the points are in
+    each piece's frame, which a translation does not change): a map that many scenes share
     (``scene.freeze_map``: an INTERACTION scenario's cases) is split and resampled once."""
     key = (kind, cfg.lane_split_m, cfg.lane_points, cfg.sign_points, scene.num_history)
-    nodes = shared_map_memo(_MAP_NODES, scene.lanes, scene.signs, key)
-    if nodes is None:
+    built = shared_map_memo(_MAP_NODES, scene.lanes, scene.signs, key)
+    if built is None:
+        first = [x.centerline for x in scene.lanes[:1]] + [x.points for x in scene.signs[:1]]
+        anchor = np.round(np.asarray(first[0], np.float64)[0]) if first else np.zeros(2)
         build = _lane_nodes if kind == "lane" else _sign_nodes
-        nodes = build(scene, cfg)
+        nodes = build(scene, cfg, -anchor)
         if is_frozen_map(scene.lanes, scene.signs):
             for value in (*nodes.values(), *nodes.get("adjacency", {}).values()):
                 if isinstance(value, np.ndarray):
                     value.flags.writeable = False
-        remember_shared_map(_MAP_NODES, scene.lanes, scene.signs, key, nodes)
+        built = (nodes, anchor)
+        remember_shared_map(_MAP_NODES, scene.lanes, scene.signs, key, built)
+    nodes, anchor = built
     ref = nodes["ref"].copy()
-    ref[:, :2] += offset
+    ref[:, :2] += anchor + offset
     return {**nodes, "ref": ref}
 
 
 _MAP_NODES: dict = {}  # shared read-only maps -> ``_lane_nodes`` / ``_sign_nodes``
 
 
-def _lane_nodes(scene: Scene, cfg: GraphConfig) -> dict:
-    """Splits the lanes into pieces, all lanes at once, and maps their topology onto the
-    pieces (map frame)."""
+def _lane_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
+    """Splits the lanes (translated by ``offset``) into pieces, all lanes at once, and maps
+    their topology onto the pieces."""
     lanes = scene.lanes
-    lines = pl.batch([lane.centerline for lane in lanes])
+    lines = pl.batch([lane.centerline for lane in lanes], offset)
     pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.lane_points)
     n = len(pieces.owner)
     first = pieces.first_piece
@@ -407,16 +413,20 @@ def _overlapping_pieces(
     return piece[e][overlap], near[overlap]
 
 
-def _sign_nodes(scene: Scene, cfg: GraphConfig) -> dict:
-    """Sign nodes (map frame): a polygon is one node, a polyline is split like a lane; nodes
-    in sign order."""
+def _sign_nodes(scene: Scene, cfg: GraphConfig, offset: np.ndarray) -> dict:
+    """Sign nodes (translated by ``offset``): a polygon is one node, a polyline is split like
+    a lane; nodes in sign order."""
     signs = scene.signs
     flags = [sign.is_polygon for sign in signs]
     is_polygon = np.array(flags, bool).reshape(-1)
     polygons = [
-        np.asarray(sign.points, np.float64) for sign, flag in zip(signs, flags, strict=True) if flag
+        np.asarray(sign.points, np.float64) + offset
+        for sign, flag in zip(signs, flags, strict=True)
+        if flag
     ]
-    lines = pl.batch([sign.points for sign, flag in zip(signs, flags, strict=True) if not flag])
+    lines = pl.batch(
+        [sign.points for sign, flag in zip(signs, flags, strict=True) if not flag], offset
+    )
     pieces = pl.split_and_resample_many(lines, cfg.lane_split_m, cfg.sign_points)
     nodes = np.ones(len(signs), np.int64)
     nodes[~is_polygon] = pieces.num_pieces

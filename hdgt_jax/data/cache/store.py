@@ -31,8 +31,12 @@ if TYPE_CHECKING:
 # right lane edges stay inside the stretch the map states; topology completed both ways.
 # 9: agent_id is int64 (track ids beyond int32 stay exact). 10: the manifest counts the
 # scenes whose map seems not to be theirs (``map_problems``); caches built before did not check.
-# 11: lane and sign nodes are built in the map's frame and then translated into the scene's
-# (``graph._map_nodes``: once per shared map), which rounds differently in the last bits.
+# 11: lane and sign nodes are built in a frame of the map's own and then translated into the
+# scene's (``graph._map_nodes``: once per shared map). Floats differ in the last bits, and
+# on the exported INTERACTION-format sets about 2e-4 of the lane_left / lane_right slots
+# differ: overlap tests of a piece end that projects onto a neighbour piece's boundary,
+# which any frame rounds its own way (moving a frame's origin by 1.4 km changes one of
+# 1,300 such pairs of a map).
 CACHE_FORMAT_VERSION = 11
 MANIFEST = "manifest.json"
 
