@@ -108,6 +108,8 @@ class SceneObjects:
     ids must agree. Use as a context manager (or call ``close``).
     """
 
+    AHEAD = 64  # scenes read ahead of use
+
     def __init__(
         self,
         bench: Any,
@@ -115,7 +117,7 @@ class SceneObjects:
         cached: cache_store.CachedSplit,
         *,
         workers: int = 0,
-        ahead: int = 64,
+        ahead: int = AHEAD,
     ):
         failed = {int(f["index"]) for f in cached.failed}
         if len(source) != len(cached) + len(failed):
@@ -426,7 +428,10 @@ def evaluate(
     host_batches = feeding.eval_batches(cached, batch_size)
     objects = None  # Waymo's overlap rate: every object of each scene, read again
     if bench is not None and hasattr(bench, "scene_objects"):
-        workers = cache_shards.worker_count(int(config.data.num_workers))
+        # Reader processes for two read-ahead windows or more (fewer scenes are read here
+        # sooner than the processes start).
+        windows = math.ceil(len(cached) / SceneObjects.AHEAD)
+        workers = cache_shards.worker_count(int(config.data.num_workers), windows)
         objects = SceneObjects(bench, source, cached, workers=workers)
     with objects or contextlib.nullcontext():
         for batch in _device_batches(
