@@ -10,6 +10,7 @@ Plain numpy, float64, variable sizes, global coordinates. Units: metres, seconds
 from __future__ import annotations
 
 import dataclasses
+import threading
 import types
 from collections.abc import Mapping
 from typing import Any
@@ -349,12 +350,17 @@ def shared_map_memo(memo: dict, lanes, signs, key: tuple = ()) -> Any:
 
 
 def remember_shared_map(memo: dict, lanes, signs, key: tuple, value: Any) -> None:
-    """Stores ``value`` for a read-only map (``freeze_map``); other maps are not kept."""
+    """Stores ``value`` for a read-only map (``freeze_map``); other maps are not kept. The
+    oldest entries go first (loaders read a map's scenes one after another)."""
     if not (lanes or signs) or not is_frozen_map(lanes, signs):
         return
-    memo[(id(lanes), id(signs), *key)] = (lanes, signs, value)
-    while len(memo) > _SHARED_MAPS_KEPT:
-        del memo[next(iter(memo))]
+    with _MEMO_LOCK:  # graph building may run in threads (Beam's DirectRunner)
+        memo[(id(lanes), id(signs), *key)] = (lanes, signs, value)
+        while len(memo) > _SHARED_MAPS_KEPT:
+            del memo[next(iter(memo))]
+
+
+_MEMO_LOCK = threading.Lock()
 
 
 _CHECKED_MAPS: dict = {}  # maps that passed ``_validate_lanes`` / ``_validate_signs``
