@@ -30,7 +30,8 @@ def main() -> None:
         "budget-minutes",
         None,
         "Wall-clock per training run, start-up and compilation included (default: the "
-        f"budget that fits every variant at --seeds seeds into {SWEEP_MINUTES:g} min).",
+        f"budget that fits every variant at --seeds seeds into {SWEEP_MINUTES:g} min; 0: no "
+        "budget, every run trains its whole schedule and an interrupted one resumes).",
     )
     seeds = flags.DEFINE_integer("seeds", 2, "Runs per variant (seeds config.seed, +1, ...).")
     variants = flags.DEFINE_list(

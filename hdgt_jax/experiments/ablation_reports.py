@@ -58,15 +58,23 @@ def _cell(stat: Mapping[str, float] | None, digits: int = 3) -> str:
 def format_markdown(results: Mapping[str, Any]) -> str:
     """The tables of ``results.md``: overall, then one per agent type with targets."""
     mr = f"MR@{results['miss_threshold_m']:g}m"
+    if results["budget_minutes"] > 0:
+        budget = (
+            f"every training run had {results['budget_minutes']:g} min of wall-clock "
+            "(start-up and compilation included), its learning-rate schedule decaying to 0 at "
+            "the budget's end"
+        )
+        steps_column = "steps in budget"
+    else:
+        budget = "equal steps: every training run trained its config's whole schedule"
+        steps_column = "steps"
     lines = [
         "# Ablation sweep",
         "",
-        f"Val split; every training run had {results['budget_minutes']:g} min of wall-clock "
-        f"(start-up and compilation included), its learning-rate schedule decaying to 0 at "
-        f"the budget's end; seeds {results['seeds']}; mean ± sample standard deviation over "
-        "the seeds.",
+        f"Val split; {budget}; seeds {results['seeds']}; mean ± sample standard deviation "
+        "over the seeds.",
         "",
-        f"| variant | what changes | runs | steps in budget | minADE (m) | minFDE (m) | {mr} | "
+        f"| variant | what changes | runs | {steps_column} | minADE (m) | minFDE (m) | {mr} | "
         "brier-minFDE | targets |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -149,7 +157,12 @@ def plot_val_curves(results: Mapping[str, Any], path: str) -> None:
     ax.set_xlim(left=0)
     ax.set_xlabel("step")
     ax.set_ylabel("val minADE (m)")
-    ax.set_title(f"val minADE, {results['budget_minutes']:g} min per run")
+    per_run = (
+        f"{results['budget_minutes']:g} min per run"
+        if results["budget_minutes"] > 0
+        else "equal steps"
+    )
+    ax.set_title(f"val minADE, {per_run}")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     fig.tight_layout()

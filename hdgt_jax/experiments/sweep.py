@@ -25,6 +25,12 @@ reports ``results.json`` (every run), ``results.md`` (mean and spread per varian
 afresh, since a resumed run would get more than the budget; a crashed run is recorded with
 its exit status and the end of its log, shown in the reports, and retried by the next
 invocation.
+
+``--budget-minutes=0`` compares at equal steps instead: no run has a time budget, every run
+trains its config's whole schedule (``train.num_steps`` or ``train.num_epochs``, with
+``train.time_limit_minutes`` off), and an unfinished run is resumed from its last checkpoint
+(equal steps do not depend on how long they took), so such a sweep may span many
+invocations.
 """
 
 from __future__ import annotations
@@ -78,6 +84,7 @@ CONSTANT_VELOCITY_S = 10.0
 # installs its signal handler within milliseconds of being called.
 _MIN_SIGNAL_DELAY_S = 1.0
 _RUN_EXIT_INTERRUPTED = 3  # the run was stopped by a signal that was not its budget
+NO_BUDGET = 0.0  # ``budget_s`` of an equal-steps sweep: every run trains its whole schedule
 
 
 # ----------------------------------------------------------------------------------------
@@ -167,6 +174,7 @@ def default_budget_s(planned: Sequence[Planned], num_seeds: int) -> float:
 
 
 def estimate_minutes(planned: Sequence[Planned], num_seeds: int, budget_s: float) -> float:
+    """Wall-clock of the sweep with per-run budget ``budget_s`` (> 0)."""
     num_runs = len(trained(planned)) * num_seeds
     cv = any(p.variant.kind == "constant_velocity" for p in planned)
     prepare = PREPARE_S_PER_SEED * data_sections(planned)
@@ -220,7 +228,7 @@ def run_sweep(
         seed, the others follow it.
       seeds: runs per variant (the spread needs 2 or more).
       budget_minutes: wall-clock per training run, start-up and compilation included; None:
-        ``default_budget_s``.
+        ``default_budget_s``; 0: no budget (equal steps, see the module docstring).
       variants: names from ``VARIANTS`` (empty: all).
       env: environment of the run processes (default: this process's).
 
@@ -235,8 +243,11 @@ def run_sweep(
     cache_dir = os.path.join(workdir, "cache")
     planned = plan(base, seed_list, cache_dir)
     budget_s = default_budget_s(planned, seeds) if budget_minutes is None else 60.0 * budget_minutes
-    if budget_s <= 0:
-        raise ValueError(f"--budget-minutes must be > 0, got {budget_minutes}")
+    if budget_s < 0:
+        raise ValueError(
+            f"--budget-minutes must be > 0, or 0 for equal steps (every run trains its whole "
+            f"schedule), got {budget_minutes}"
+        )
     chosen = select(planned, variants)
     for p in chosen:  # a variant's config is checked before anything runs
         for config in p.configs.values():
@@ -264,24 +275,33 @@ def run_sweep(
                 else budget_s + AFTER_BUDGET_S
                 for n, _ in runs[k:]
             )
-            print(
-                f"{tag}: {_summary(record)} ({(time.monotonic() - start) / 60:.1f} min so far, "
-                f"at most ~{left / 60:.0f} min left)",
-                flush=True,
-            )
+            so_far = f"{(time.monotonic() - start) / 60:.1f} min so far"
+            if budget_s != NO_BUDGET:
+                so_far += f", at most ~{left / 60:.0f} min left"
+            print(f"{tag}: {_summary(record)} ({so_far})", flush=True)
         results = collect(workdir, chosen, seed_list, budget_s)
         write_reports(workdir, results)
     return results
 
 
 def _announce(workdir, chosen, runs, seeds, budget_s, default_budget, env) -> None:
-    print(
+    head = (
         f"sweep in {workdir}: {len(runs)} runs ({len(trained(chosen))} trained variants x "
-        f"{seeds} seed(s) + baselines), {budget_s / 60:g} min per training run, estimated "
-        f"{estimate_minutes(chosen, seeds, budget_s):.0f} min"
-        + (f" (the default: the whole table in {SWEEP_MINUTES:g} min)" if default_budget else ""),
-        flush=True,
+        f"{seeds} seed(s) + baselines), "
     )
+    if budget_s == NO_BUDGET:
+        head += (
+            "equal steps: every run trains its whole schedule, an interrupted one resumes from "
+            "its last checkpoint"
+        )
+    else:
+        head += (
+            f"{budget_s / 60:g} min per training run, estimated "
+            f"{estimate_minutes(chosen, seeds, budget_s):.0f} min"
+        )
+        if default_budget:
+            head += f" (the default: the whole table in {SWEEP_MINUTES:g} min)"
+    print(head, flush=True)
     for p in chosen:
         if p.unavailable:
             print(f"  {p.variant.name}: unavailable: {p.unavailable}", flush=True)
@@ -289,7 +309,9 @@ def _announce(workdir, chosen, runs, seeds, budget_s, default_budget, env) -> No
             print(f"  {p.variant.name}: the same config as {p.same_as}; its runs count", flush=True)
     if seeds < 2:
         print("  one seed: no spread in the table", flush=True)
-    if (os.environ if env is None else env).get("JAX_COMPILATION_CACHE_DIR"):
+    if budget_s != NO_BUDGET and (os.environ if env is None else env).get(
+        "JAX_COMPILATION_CACHE_DIR"
+    ):
         print(
             "  JAX_COMPILATION_CACHE_DIR is set: a run that finds its programs compiled gets "
             "more training steps within its budget",
@@ -308,14 +330,15 @@ def _run(
     """The record of one run: the one in ``workdir`` if it finished, else a new one."""
     run_dir = os.path.join(workdir, "runs", planned.variant.name, f"seed_{seed}")
     config = planned.configs[seed]
-    record = _finished(run_dir, config, tag)
+    record = _finished(run_dir, config, tag, resume=budget_s == NO_BUDGET)
     if record is not None:
         return record
     if planned.variant.kind == "constant_velocity":
         print(f"{tag}: evaluating", flush=True)
         record = _constant_velocity_run(config, run_dir)
     else:
-        print(f"{tag}: training for {budget_s / 60:g} min", flush=True)
+        what = "its whole schedule" if budget_s == NO_BUDGET else f"for {budget_s / 60:g} min"
+        print(f"{tag}: training {what}", flush=True)
         record = _train_run(config, run_dir, budget_s, env)
     record.update(variant=planned.variant.name, seed=seed, budget_s=budget_s)
     record["config"] = config.to_dict()
@@ -323,9 +346,12 @@ def _run(
     return record
 
 
-def _finished(run_dir: str, config: ml_collections.ConfigDict, tag: str) -> dict | None:
+def _finished(
+    run_dir: str, config: ml_collections.ConfigDict, tag: str, resume: bool = False
+) -> dict | None:
     """The record of a finished run of this config, or None after clearing an unfinished or
-    crashed one."""
+    crashed one (with ``resume``, an unfinished run's directory is kept: its training
+    resumes from its last checkpoint)."""
     record_path = os.path.join(run_dir, RUN_FILE)
     if os.path.exists(record_path):
         with open(record_path) as f:
@@ -340,6 +366,9 @@ def _finished(run_dir: str, config: ml_collections.ConfigDict, tag: str) -> dict
             print(f"{tag}: done before, skipped", flush=True)
             return record
         print(f"{tag}: crashed before ({record['error'][:200]}); running it again", flush=True)
+    elif os.path.exists(run_dir) and resume:
+        print(f"{tag}: unfinished run (the sweep was interrupted): resuming it", flush=True)
+        return None
     elif os.path.exists(run_dir):
         print(f"{tag}: unfinished run (the sweep was interrupted): starting it afresh", flush=True)
     if os.path.exists(run_dir):
@@ -390,9 +419,10 @@ def _train_run(
         f"--budget_s={budget_s!r}",
     ]
     child_env = {**(os.environ if env is None else env), "TQDM_MININTERVAL": "10"}
-    # Generous: the budget plus the evaluation of a large val split.
-    limit = budget_s + max(600.0, budget_s)
-    with open(os.path.join(run_dir, LOG_FILE), "w") as log:
+    # Generous: the budget plus the evaluation of a large val split (none without a budget).
+    limit = None if budget_s == NO_BUDGET else budget_s + max(600.0, budget_s)
+    # A resumed run's log goes on after the previous process's.
+    with open(os.path.join(run_dir, LOG_FILE), "a") as log:
         proc = subprocess.Popen(cmd, cwd=REPO, env=child_env, stdout=log, stderr=subprocess.STDOUT)
         try:
             rc = proc.wait(timeout=limit)
@@ -523,24 +553,32 @@ class _Budget:
 
 
 def run_one(run_dir: str, launched_at: float, budget_s: float) -> int:
-    """Trains the run of ``run_dir/spec.json`` until its budget is spent or its schedule ends,
-    then evaluates the latest checkpoint on val; writes ``outcome.json``. Returns the exit
-    status (``_RUN_EXIT_INTERRUPTED`` when another signal stopped the training)."""
+    """Trains the run of ``run_dir/spec.json`` until its budget is spent or its schedule ends
+    (``NO_BUDGET``: until its schedule ends, resuming a checkpoint there), then evaluates the
+    latest checkpoint on val; writes ``outcome.json``. Returns the exit status
+    (``_RUN_EXIT_INTERRUPTED`` when another signal stopped the training)."""
     with open(os.path.join(run_dir, SPEC_FILE)) as f:
         spec = json.load(f)
     config = ml_collections.ConfigDict(spec["config"])
-    deadline = launched_at + budget_s
-    # The learning-rate schedule follows the clock and decays to 0 at the budget's end
-    # (``train.time_limit_minutes``); the budget signal stays as the backstop.
-    config.train.time_limit_minutes = max(deadline - time.time(), 1e-3) / 60.0
-    with _Budget(deadline) as budget:
+    if budget_s == NO_BUDGET:
+        config.train.time_limit_minutes = 0.0  # the schedule follows the steps
         state = train_loop.train_and_evaluate(config, run_dir)
+        spent = False
+    else:
+        deadline = launched_at + budget_s
+        # The learning-rate schedule follows the clock and decays to 0 at the budget's end
+        # (``train.time_limit_minutes``); the budget signal stays as the backstop.
+        config.train.time_limit_minutes = max(deadline - time.time(), 1e-3) / 60.0
+        with _Budget(deadline) as budget:
+            state = train_loop.train_and_evaluate(config, run_dir)
+        spent = budget.fired or time.time() >= deadline
     wall = time.time() - launched_at
     steps = int(np.asarray(state.step))
     _, train_split = run_config.load_split(config, run_dir, "train", progress=False)
     total = run_config.schedule(config, len(train_split)).total_steps
-    spent = budget.fired or time.time() >= deadline
     reason = "schedule" if steps >= total else "budget" if spent else "interrupted"
+    # Without a budget, the wall clock is this process's (a resumed run's earlier ones are
+    # in its log).
     outcome = {"steps": steps, "total_steps": total, "stop_reason": reason, "wall_clock_s": wall}
     if reason == "interrupted":
         _write_json(os.path.join(run_dir, OUTCOME_FILE), outcome)

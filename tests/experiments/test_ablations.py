@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 
 import pytest
 
@@ -232,3 +233,35 @@ def test_the_default_budget_fits_the_whole_table_into_90_minutes():
     with pytest.raises(ValueError, match="unknown variant"):
         sweep_lib.select(planned, ["full", "nope"])
     assert os.path.exists(os.path.join(sweep_lib.REPO, "configs", "default.py"))
+
+
+def test_an_equal_steps_sweep_trains_whole_schedules_and_resumes_an_unfinished_run(
+    tmp_path, capsys
+):
+    """``--budget-minutes=0``: no time limit, the run trains its schedule; a run the sweep
+    was interrupted in goes on from its last checkpoint instead of starting again."""
+    workdir = tmp_path / "sweep"
+    config = _tiny_config()
+    config.train.checkpoint_every = 2
+    results = sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=0, variants=["mlp"])
+    (run,) = results["variants"][0]["runs"]
+    assert run["status"] == "ok" and run["steps"] == run["total_steps"] == 4
+    assert run["stop_reason"] == "schedule" and [s for s, _ in run["curve"]] == [2, 4]
+    assert "equal steps" in (workdir / "results.md").read_text()
+    # Interrupted after the step-2 checkpoint: its record and later checkpoints are gone.
+    run_dir = workdir / "runs" / "mlp" / "seed_0"
+    for name in (sweep_lib.RUN_FILE, sweep_lib.OUTCOME_FILE):
+        (run_dir / name).unlink()
+    for ckpt in (run_dir / "checkpoints" / "periodic").iterdir():
+        if ckpt.name != "2":
+            shutil.rmtree(ckpt)
+    capsys.readouterr()
+    resumed = sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=0, variants=["mlp"])
+    assert "unfinished run (the sweep was interrupted): resuming it" in capsys.readouterr().out
+    (again,) = resumed["variants"][0]["runs"]
+    assert again["status"] == "ok" and again["steps"] == 4
+    log = (run_dir / sweep_lib.LOG_FILE).read_text()
+    assert "at step 2" in log.split("resumed from")[-1][:400], log[-2000:]
+    assert again["metrics"]["overall"] == pytest.approx(run["metrics"]["overall"])
+    with pytest.raises(ValueError, match="0 for equal steps"):
+        sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=-1, variants=["mlp"])
