@@ -360,15 +360,16 @@ def evaluate(
     ``scenes_not_built``; a ``submission`` is then refused, naming them, unless
     ``allow_incomplete_submission`` (then a report next to it lists them).
 
-    Prints a metrics table (overall and per agent type) and, for a real dataset, its own
-    benchmark metrics (``hdgt_jax.leaderboard``); writes
+    Prints a metrics table (overall and per agent type), one per trajectory type and, for a real
+    dataset, its own benchmark metrics (``hdgt_jax.leaderboard``); writes
     ``workdir/eval/<split>_<checkpoint>.json`` (minADE, minFDE, MR, brier_minFDE, num_targets,
-    per-type sub-objects, ``benchmark``: the dataset's metric set, ``selection``: the mode
-    selection rule of every metric) and ``.npz`` (per target: scene id, agent id, agent type,
-    global trajectories [K, F, 2], probabilities [K]). With ``submission`` the benchmark's
-    submission file(s) are written there (INTERACTION: a directory, Argoverse 2: a parquet,
-    Waymo: a ``.tar.gz`` with ``submission_header``, checked before any work, and the
-    model's parameter count, plus a report of what it lacks).
+    per-type sub-objects, ``trajectory_types``: the same per trajectory type of the targets'
+    futures (Waymo's classes, ``metrics.trajectory_types``), ``benchmark``: the dataset's metric
+    set, ``selection``: the mode selection rule of every metric) and ``.npz`` (per target: scene
+    id, agent id, agent type, global trajectories [K, F, 2], probabilities [K]). With
+    ``submission`` the benchmark's submission file(s) are written there (INTERACTION: a
+    directory, Argoverse 2: a parquet, Waymo: a ``.tar.gz`` with ``submission_header``, checked
+    before any work, and the model's parameter count, plus a report of what it lacks).
 
     ``baseline`` (``BASELINES``) scores a baseline on the same split, cache and targets
     instead, into ``<split>_baseline_<name>.json`` / ``.npz`` with the same keys plus
@@ -453,9 +454,12 @@ def evaluate(
                 keep = ("scene", "agent_id", "is_ego", "traj", "prob", "cur_xy", "cur_heading")
                 targets.append({k: target[k] for k in keep})
     result = finalize(accumulated)
+    by_trajectory = trajectory_type_metrics(accumulated)
     out = {
         **result["overall"],
         **{k: v for k, v in result.items() if k != "overall"},
+        # What the targets do in their future (Waymo's classes, ``metrics.trajectory_types``).
+        "trajectory_types": by_trajectory,
         "split": split,
         "checkpoint": None if restore is None else str(checkpoint),
         "step": None if step is None else int(step),
@@ -480,6 +484,7 @@ def evaluate(
         if step is not None:
             what += f" (step {step})"
         print(format_table(result, title=f"{split} @ {what}"))
+        print(format_table(by_trajectory, title="by trajectory type (Waymo's classes)"))
         if bench:
             print(
                 format_benchmark(config.data.dataset, out["benchmark"]["metrics"], bench.HEADLINE)
@@ -587,14 +592,15 @@ def scene_rows(batch: Batch, pred: Any, scene_ids: tuple[str, ...]) -> dict[str,
 def format_table(result: Mapping[str, Mapping[str, float]], *, title: str = "") -> str:
     """A plain-text table: one row per group (overall, agent types), one column per metric."""
     columns = ("minADE", "minFDE", "MR", "brier_minFDE", "num_targets")
+    width = max([12, *(len(g) + 1 for g in result)])
     lines = [title] if title else []
-    lines.append(f"{'':<12}" + "".join(f"{c:>14}" for c in columns))
+    lines.append(f"{'':<{width}}" + "".join(f"{c:>14}" for c in columns))
     for group, values in result.items():
         cells = []
         for c in columns:
             v = values.get(c, float("nan"))
             cells.append(f"{int(v):>14d}" if c == "num_targets" else f"{v:>14.4f}")
-        lines.append(f"{group:<12}" + "".join(cells))
+        lines.append(f"{group:<{width}}" + "".join(cells))
     return "\n".join(lines)
 
 
@@ -624,6 +630,21 @@ def finalize(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float
         values = {k: float(np.asarray(v)) for k, v in result[group].items()}
         values["num_targets"] = int(values["num_targets"])
         out[group] = values
+    return out
+
+
+def trajectory_type_metrics(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
+    """The metrics of every trajectory type with targets (``metrics.TRAJECTORY_TYPES`` order):
+    type name -> the same keys as a group of ``finalize``."""
+    result = metrics_lib.finalize(jax.device_get(accumulated))
+    out = {}
+    for name, group in zip(
+        metrics_lib.TRAJECTORY_TYPES, metrics_lib.TRAJECTORY_GROUPS, strict=True
+    ):
+        values = {k: float(np.asarray(v)) for k, v in result[group].items()}
+        values["num_targets"] = int(values["num_targets"])
+        if values["num_targets"]:
+            out[name] = values
     return out
 
 

@@ -333,7 +333,17 @@ def _forward(apply_fn: Callable, params, batch: Batch) -> tuple[chex.Array, chex
     return batching.apply_batch(apply_fn, params, batch)
 
 
-def _accumulate(traj, logits, batch: Batch, miss_threshold_m: float) -> metrics.Accumulators:
+def _accumulate(
+    traj, logits, batch: Batch, miss_threshold_m: float, trajectory_groups: bool = False
+) -> metrics.Accumulators:
+    kinds = None
+    if trajectory_groups:
+        kinds = metrics.trajectory_types(
+            batch.agent_hist[..., -1, :],
+            batch.agent_future,
+            batch.agent_future_state,
+            batch.agent_future_mask,
+        )
     return metrics.accumulate(
         traj,
         logits,
@@ -342,6 +352,7 @@ def _accumulate(traj, logits, batch: Batch, miss_threshold_m: float) -> metrics.
         batch.agent_is_target,
         batch.agent_type,
         miss_threshold_m,
+        kinds,
     )
 
 
@@ -403,7 +414,8 @@ def make_train_step(
 def make_eval_step(
     model: nn.Module, miss_threshold_m: float = 2.0
 ) -> Callable[[dict, Batch], metrics.Accumulators]:
-    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping).
+    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping),
+    with the ``metrics.TRAJECTORY_GROUPS``.
 
     Memoised on (model, threshold), both hashable values: the periodic evaluation of a run,
     a later ``evaluate`` of it and every split it scores share one compiled program.
@@ -411,6 +423,6 @@ def make_eval_step(
 
     def eval_step(params, batch: Batch) -> metrics.Accumulators:
         traj, logits = _forward(model.apply, params, batch)
-        return _accumulate(traj, logits, batch, miss_threshold_m)
+        return _accumulate(traj, logits, batch, miss_threshold_m, trajectory_groups=True)
 
     return jax.jit(eval_step, compiler_options=host_memory.compile_options())

@@ -108,3 +108,126 @@ def test_perfect_prediction_scores_zero():
     np.testing.assert_allclose(got["overall"]["minFDE"], 0.0, atol=1e-6)
     assert got["overall"]["MR"] == 0.0
     np.testing.assert_allclose(got["overall"]["brier_minFDE"], 0.0, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------
+# Trajectory types (Waymo's classes)
+# ----------------------------------------------------------------------------------------
+
+_classify = jax.jit(metrics.trajectory_types)
+
+
+def _track(speed, end_xy, end_heading, end_speed=None, heading=0.0, origin=(0.0, 0.0)):
+    """(current features [10], future [F, 2], future state [F, 3], mask [F]) of one agent
+    that starts at ``origin`` with ``heading`` and ends (step F-1) at ``end_xy`` with
+    ``end_heading``, both given relative to the start pose and rotated into the frame."""
+    c, s = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, -s], [s, c]])
+    current = np.zeros(10, np.float32)
+    current[:2] = origin
+    current[2:4] = rot @ [speed, 0.0]
+    current[4:6] = c, s
+    current[8] = 1.0
+    future = np.zeros((F, 2), np.float32)
+    state = np.zeros((F, 3), np.float32)
+    mask = np.ones(F, bool)
+    end_speed = speed if end_speed is None else end_speed
+    future[-1] = np.asarray(origin) + rot @ np.asarray(end_xy)
+    h = heading + end_heading
+    state[-1] = end_speed * np.cos(h), end_speed * np.sin(h), np.angle(np.exp(1j * h))
+    return current, future, state, mask
+
+
+# One track of every class: (expected type, track arguments).
+_EXAMPLES = (
+    ("stationary", (1.0, (3.0, 0.5), 0.1)),
+    ("straight", (10.0, (40.0, 3.0), 0.2)),
+    ("straight_left", (10.0, (40.0, 6.0), 0.1)),
+    ("straight_right", (10.0, (40.0, -6.0), -0.1)),
+    ("left_u_turn", (5.0, (-8.0, 10.0), 3.0)),
+    ("left_turn", (8.0, (15.0, 15.0), np.pi / 2)),
+    ("right_u_turn", (5.0, (-8.0, -10.0), -3.0)),
+    ("right_turn", (8.0, (15.0, -15.0), -np.pi / 2)),
+    # A slow track that moves 6 m is not stationary; a fast one that moves 2 m is not either.
+    ("straight", (1.0, (6.0, 0.0), 0.0)),
+    ("straight", (3.0, (2.0, 0.0), 0.0, 3.0)),
+    # Turned right but ended on the left: Waymo calls it a left turn.
+    ("left_turn", (8.0, (15.0, 2.0), -1.0)),
+)
+
+
+def _batch(tracks):
+    return tuple(np.stack(x) for x in zip(*tracks, strict=True))
+
+
+def test_every_trajectory_type_is_recognised():
+    names = [name for name, _ in _EXAMPLES]
+    got = np.asarray(_classify(*_batch([_track(*args) for _, args in _EXAMPLES])))
+    assert [metrics.TRAJECTORY_TYPES[i] for i in got] == names
+    assert set(names) == set(metrics.TRAJECTORY_TYPES) - {"unclassified"}
+
+
+def test_unobserved_agents_are_unclassified_and_the_last_valid_step_ends_a_track():
+    current, future, state, mask = _track(8.0, (15.0, 15.0), np.pi / 2)
+    unobserved = current.copy()
+    unobserved[8] = 0.0
+    no_future = np.zeros_like(mask)
+    # The turn is over by step 2; later labels missing (their values are never read).
+    early = future.copy(), state.copy(), np.zeros_like(mask)
+    early[0][2], early[1][2], early[2][:3] = future[-1], state[-1], True
+    early[0][-1], early[1][-1] = 99.0, 0.0
+    got = _classify(
+        *_batch(
+            [
+                (unobserved, future, state, mask),
+                (current, future, state, no_future),
+                (current, *early),
+            ]
+        )
+    )
+    assert [metrics.TRAJECTORY_TYPES[i] for i in np.asarray(got)] == [
+        "unclassified",
+        "unclassified",
+        "left_turn",
+    ]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    heading=st.floats(-np.pi, np.pi),
+    x=st.floats(-50.0, 50.0),
+    y=st.floats(-50.0, 50.0),
+)
+def test_the_type_does_not_depend_on_the_start_pose(heading, x, y):
+    """The same motion from any start pose (the current step need not be the frame's
+    origin, and the headings may wrap around pi) has the same type."""
+    tracks = [_track(*args[:3], *args[3:], heading=heading, origin=(x, y)) for _, args in _EXAMPLES]
+    got = np.asarray(_classify(*_batch(tracks)))
+    assert [metrics.TRAJECTORY_TYPES[i] for i in got] == [name for name, _ in _EXAMPLES]
+
+
+def test_trajectory_groups_partition_the_targets_and_match_numpy():
+    traj, logits, gt, gt_mask, target, agent_type = random_inputs(3)
+    kinds = np.random.default_rng(0).integers(0, len(metrics.TRAJECTORY_TYPES), (B, A))
+    kinds = kinds.astype(np.int32)
+    got = metrics.finalize(
+        jax.jit(metrics.accumulate)(
+            traj, logits, gt, gt_mask, target, agent_type, trajectory_type=kinds
+        )
+    )
+    assert set(got) == set(metrics.GROUPS) | set(metrics.TRAJECTORY_GROUPS)
+    counts = [int(got[g]["num_targets"]) for g in metrics.TRAJECTORY_GROUPS]
+    assert sum(counts) == int(got["overall"]["num_targets"]) and max(counts) > 0
+    for i, group in enumerate(metrics.TRAJECTORY_GROUPS):
+        only = target & (kinds == i)
+        expected = numpy_metrics(traj, logits, gt, gt_mask, only, agent_type, 2.0)["overall"]
+        assert int(got[group]["num_targets"]) == expected["num_targets"]
+        for m in metrics.METRICS:
+            np.testing.assert_allclose(got[group][m], expected[m], rtol=1e-5, atol=1e-6)
+    merged = metrics.merge(
+        metrics.zeros(trajectory_groups=True),
+        got_acc := jax.jit(metrics.accumulate)(
+            traj, logits, gt, gt_mask, target, agent_type, trajectory_type=kinds
+        ),
+    )
+    assert jax.tree.structure(merged) == jax.tree.structure(got_acc)

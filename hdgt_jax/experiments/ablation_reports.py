@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from hdgt_jax import evaluation
-from hdgt_jax.metrics import GROUPS, METRICS
+from hdgt_jax.metrics import GROUPS, METRICS, TRAJECTORY_GROUPS, TRAJECTORY_TYPES
 
 
 def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -30,7 +30,7 @@ def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "steps": stats([r["steps"] for r in runs]),
         "wall_clock_s": stats([r["wall_clock_s"] for r in runs]),
     }
-    groups = [g for g in GROUPS if all(g in r["metrics"] for r in runs)]
+    groups = [g for g in GROUPS + TRAJECTORY_GROUPS if all(g in r["metrics"] for r in runs)]
     for group in groups:
         out[group] = {k: stats([r["metrics"][group][k] for r in runs]) for k in METRICS}
         out[group]["num_targets"] = sorted({r["metrics"][group]["num_targets"] for r in runs})
@@ -118,9 +118,40 @@ def format_markdown(results: Mapping[str, Any]) -> str:
                 f"| {v['variant']} | {_cell(g['minADE'])} | {_cell(g['minFDE'])} | "
                 f"{_cell(g['MR'])} | {_cell(g['brier_minFDE'])} | {targets} |"
             )
+    lines += _trajectory_table(results)
     if problems:
         lines += ["", "## Crashed runs", "", *problems]
     return "\n".join(lines) + "\n"
+
+
+def _trajectory_table(results: Mapping[str, Any]) -> list[str]:
+    """minADE per trajectory type of the targets (Waymo's classes), one row per variant;
+    the types that every variant's runs have targets of."""
+    rows = [v for v in results["variants"] if v.get("summary")]
+    names = [
+        (name, group)
+        for name, group in zip(TRAJECTORY_TYPES, TRAJECTORY_GROUPS, strict=True)
+        if rows and all(group in v["summary"] for v in rows)
+    ]
+    if not names:
+        return []
+    counts = "/".join(
+        "/".join(str(n) for n in rows[0]["summary"][g]["num_targets"]) for _, g in names
+    )
+    lines = [
+        "",
+        "## minADE (m) by trajectory type",
+        "",
+        "What each target does in its future, by Waymo Open Motion's classes "
+        f"(`metrics.trajectory_types`); targets per type: {counts}.",
+        "",
+        "| variant | " + " | ".join(n.replace("_", " ") for n, _ in names) + " |",
+        "| --- |" + " --- |" * len(names),
+    ]
+    for v in rows:
+        cells = " | ".join(_cell(v["summary"][g]["minADE"]) for _, g in names)
+        lines.append(f"| {v['variant']} | {cells} |")
+    return lines
 
 
 def plot_val_curves(results: Mapping[str, Any], path: str) -> None:

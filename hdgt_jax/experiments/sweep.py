@@ -62,7 +62,7 @@ from hdgt_jax.experiments.variants import (
     variant_config,
 )
 from hdgt_jax.logging_utils import read_metrics
-from hdgt_jax.metrics import GROUPS, METRICS
+from hdgt_jax.metrics import GROUPS, METRICS, TRAJECTORY_GROUPS, TRAJECTORY_TYPES
 from hdgt_jax.workdir_lock import WorkdirLock
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -497,13 +497,18 @@ def _constant_velocity_run(config: ml_collections.ConfigDict, run_dir: str) -> d
 
 
 def metrics_of(result: Mapping[str, Any]) -> dict[str, dict[str, float]]:
-    """The generic metrics of an evaluation JSON: overall and every agent type with targets."""
+    """The generic metrics of an evaluation JSON: overall, every agent type with targets and
+    every trajectory type with targets (``trajectory/<type>``)."""
     keys = (*METRICS, "num_targets")
     out = {"overall": {k: result[k] for k in keys}}
     for group in GROUPS[1:]:
         values = result.get(group)
         if values and values.get("num_targets", 0) > 0:
             out[group] = {k: values[k] for k in keys}
+    by_type = result.get("trajectory_types", {})
+    for name, group in zip(TRAJECTORY_TYPES, TRAJECTORY_GROUPS, strict=True):
+        if by_type.get(name, {}).get("num_targets", 0) > 0:
+            out[group] = {k: by_type[name][k] for k in keys}
     return out
 
 

@@ -112,6 +112,9 @@ def test_reports_hold_finite_numbers_on_the_same_targets(sweep):
         for key in ("minADE", "minFDE", "MR", "brier_minFDE"):
             assert _finite(overall[key]), (name, key, overall[key])
         assert run["metrics"]["vehicle"]["num_targets"] > 0  # per-type groups with targets
+        # Every target in exactly one trajectory type.
+        kinds = [v for g, v in run["metrics"].items() if g.startswith("trajectory/")]
+        assert kinds and sum(v["num_targets"] for v in kinds) == overall["num_targets"]
         targets.add(overall["num_targets"])
         summary = by_name[name]["summary"]["overall"]
         assert summary["minADE"] == {"mean": overall["minADE"], "std": 0.0, "n": 1}
@@ -121,6 +124,12 @@ def test_reports_hold_finite_numbers_on_the_same_targets(sweep):
         row = next(line for line in table.splitlines() if line.startswith(f"| {name} |"))
         minade = by_name[name]["runs"][0]["metrics"]["overall"]["minADE"]
         assert f"{minade:.3f}" in row
+    by_type = table.split("## minADE (m) by trajectory type")[1]
+    for name in ("mlp", "constant_velocity"):
+        row = next(line for line in by_type.splitlines() if line.startswith(f"| {name} |"))
+        group = next(g for g in by_name[name]["runs"][0]["metrics"] if g.startswith("traj"))
+        minade = by_name[name]["runs"][0]["metrics"][group]["minADE"]
+        assert f"{minade:.3f}" in row, (group, row)
     png = (workdir / "val_curves.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 5000
 
