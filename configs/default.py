@@ -125,6 +125,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.loader_threads = 2
     config.train.loader_workers = 0
     config.train.agent_drop_rate = 0.1  # agent-drop augmentation (non-target agents)
+    # The agents the loss scores: "targets" (the dataset's), or "agents": every real agent
+    # with a labelled future step (needs data.max_targets = 0: the model computes every row).
+    config.train.supervise = "targets"
     config.train.cls_weight = 0.1  # weight of the mode-classification loss
     config.train.miss_threshold_m = 2.0  # miss rate: final displacement above this
     config.train.debug_nan_at_step = -1  # > 0: NaN inputs for that step (tests the NaN stop)

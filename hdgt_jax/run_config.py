@@ -449,6 +449,14 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
             f"train.checkpoint_every_minutes must be >= 0 (0: off), got "
             f"{train.checkpoint_every_minutes}"
         )
+    supervise = train.get("supervise", "targets")
+    if supervise not in training.SUPERVISE:
+        raise ValueError(f"train.supervise must be one of {training.SUPERVISE}, got {supervise!r}")
+    if supervise == "agents" and data.max_targets > 0:
+        raise ValueError(
+            f"train.supervise='agents' needs data.max_targets=0 (got {data.max_targets}): "
+            "with a bound the model computes the target agents' rows only"
+        )
     devices = jax.device_count() if num_devices is None else num_devices
     for name in ("batch_size", "eval_batch_size"):
         value = train[name]
@@ -476,7 +484,7 @@ class LoopSettings:
       num_eval_plot_scenes: val scenes plotted at each evaluation.
       loader_workers, loader_threads, prefetch: the input pipeline's processes, threads and
         batches read ahead.
-      agent_drop_rate, cls_weight, miss_threshold_m: the train step's settings.
+      agent_drop_rate, cls_weight, miss_threshold_m, supervise: the train step's settings.
       debug_nan_at_step: > 0: NaN inputs for that update (tests the NaN stop).
       learning_rate, weight_decay, clip_norm: the optimizer's.
       auto_matmul_dtype: ``model.matmul_dtype`` is "auto" (the loop reports what it chose).
@@ -498,6 +506,7 @@ class LoopSettings:
     agent_drop_rate: float
     cls_weight: float
     miss_threshold_m: float
+    supervise: str
     debug_nan_at_step: int
     learning_rate: float
     weight_decay: float
@@ -526,6 +535,7 @@ def loop_settings(config: ml_collections.ConfigDict) -> LoopSettings:
         agent_drop_rate=float(train.agent_drop_rate),
         cls_weight=float(train.cls_weight),
         miss_threshold_m=float(train.miss_threshold_m),
+        supervise=str(train.get("supervise", "targets")),
         debug_nan_at_step=int(train.get("debug_nan_at_step", -1)),
         learning_rate=float(optim.learning_rate),
         weight_decay=float(optim.weight_decay),

@@ -153,6 +153,7 @@ def _train(
         agent_drop_rate=settings.agent_drop_rate,
         cls_weight=settings.cls_weight,
         miss_threshold_m=settings.miss_threshold_m,
+        supervise=settings.supervise,
     )
     # The validation graphs have every target of a scene (``run_config.BOUNDED_SPLIT``).
     eval_model = run_config.eval_model(config, train_source.num_future)

@@ -356,15 +356,29 @@ def _accumulate(
     )
 
 
+SUPERVISE = ("targets", "agents")
+
+
+def supervised_agents(batch: Batch, supervise: str) -> chex.Array:
+    """bool [B, A]: the agents the loss scores. "targets": the dataset's prediction targets;
+    "agents": every real agent with a labelled future step (a model computes every row)."""
+    if supervise == "targets":
+        return batch.agent_is_target
+    return batch.agent_mask & jnp.any(batch.agent_future_mask, axis=-1)
+
+
 def make_train_step(
     agent_drop_rate: float = 0.1,
     cls_weight: float = 0.1,
     miss_threshold_m: float = 2.0,
+    supervise: str = "targets",
 ) -> Callable[[TrainState, Batch, chex.PRNGKey], tuple[TrainState, dict]]:
     """Builds the jitted ``train_step(state, batch, rng) -> (state, metrics)``.
 
     ``state`` is donated: do not use it after the call. ``rng`` is the run's base key; the
-    step key is ``fold_in(rng, state.step)``.
+    step key is ``fold_in(rng, state.step)``. ``supervise`` ("targets" or "agents",
+    ``supervised_agents``) picks the agents the loss scores, after agent-drop (which drops
+    non-targets only); the metrics' accumulators score the targets either way.
 
     The metrics dict holds float scalars "loss", "reg_loss", "cls_loss", "num_targets",
     "grad_norm" (before clipping), "learning_rate" (the rate this update used; present when
@@ -375,11 +389,16 @@ def make_train_step(
         raise ValueError(
             f"make_train_step: agent_drop_rate must be in [0, 1), got {agent_drop_rate}"
         )
+    if supervise not in SUPERVISE:
+        raise ValueError(
+            f"make_train_step: supervise must be one of {SUPERVISE}, got {supervise!r}"
+        )
 
     def train_step(state: TrainState, batch: Batch, rng: chex.PRNGKey):
         key = jax.random.fold_in(rng, state.step)
         keys = jax.random.split(key, batch.agent_mask.shape[0])
         batch = jax.vmap(functools.partial(drop_agents, rate=agent_drop_rate))(batch, keys)
+        scored = supervised_agents(batch, supervise)
 
         def loss_fn(flat_params):
             params = state.layout.unflatten(flat_params)
@@ -389,7 +408,7 @@ def make_train_step(
                 logits,
                 batch.agent_future,
                 batch.agent_future_mask,
-                batch.agent_is_target,
+                scored,
                 cls_weight,
             )
             return out["loss"], (out, traj, logits)

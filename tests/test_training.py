@@ -337,3 +337,35 @@ def test_create_train_state_needs_a_batch_axis():
     tx, _ = training.make_optimizer(1e-3, 0.0, 0, 10)
     with pytest.raises(ValueError, match="batch axis"):
         training.create_train_state(jax.random.key(0), MODEL, gf.random_graph(0), tx)
+
+
+def test_supervising_every_agent_scores_the_non_targets_futures_too():
+    """``supervise="agents"``: the loss also scores every real non-target with a labelled
+    future step (the MLP baseline: the same loss path, a fast compile)."""
+    from hdgt_jax.model.baselines import MLPBaseline
+
+    model = MLPBaseline(hidden=16, num_layers=1, num_modes=3, num_future=30)
+    batch = jax.tree.map(np.asarray, half(scenes_batch(), 0))
+    tx = optimizer()
+    params = training.create_train_state(jax.random.key(0), model, batch, tx).params
+    steps = {s: training.make_train_step(0.0, supervise=s) for s in training.SUPERVISE}
+
+    def loss(supervise, b):
+        state = training.TrainState.create(apply_fn=model.apply, params=params, tx=tx)
+        _, out = steps[supervise](state, b, jax.random.key(1))
+        return float(out["loss"]), int(out["num_targets"]), out["accumulators"]
+
+    others = batch.agent_mask & ~batch.agent_is_target & batch.agent_future_mask.any(-1)
+    assert others.any()
+    moved = batch.replace(agent_future=np.where(others[..., None, None], 50.0, batch.agent_future))
+    base, n_targets, acc = loss("targets", batch)
+    assert loss("targets", moved)[0] == base  # a non-target's future is not scored
+    every, n_agents, acc_every = loss("agents", batch)
+    assert n_agents == n_targets + int(others.sum())
+    assert loss("agents", moved)[0] > every
+    # Without labelled non-targets the two losses are one; the metrics score targets only.
+    unlabelled = batch.replace(agent_future_mask=batch.agent_future_mask & ~others[..., None])
+    assert loss("agents", unlabelled)[0] == pytest.approx(loss("targets", unlabelled)[0])
+    assert int(acc_every["overall"]["count"]) == int(acc["overall"]["count"])
+    with pytest.raises(ValueError, match="supervise must be one of"):
+        training.make_train_step(supervise="everyone")

@@ -199,6 +199,18 @@ def test_interval_fields_are_checked(tmp_path):
         train_loop.train_and_evaluate(config, str(tmp_path / "run"))
 
 
+def test_supervising_every_agent_is_checked_against_the_target_bound(tmp_path):
+    config = tiny.get_config()
+    config.train.supervise = "everyone"
+    with pytest.raises(ValueError, match="train.supervise must be one of"):
+        train_loop.train_and_evaluate(config, str(tmp_path / "run"))
+    config.train.supervise = "agents"  # the tiny config bounds the targets per graph
+    with pytest.raises(ValueError, match="needs data.max_targets=0 \\(got 2\\)"):
+        train_loop.train_and_evaluate(config, str(tmp_path / "run"))
+    config.data.max_targets = 0
+    run_config.validate_config(config)
+
+
 def test_time_limit_stops_with_a_checkpoint_and_the_schedule_decayed(
     trained, tmp_path, monkeypatch
 ):
