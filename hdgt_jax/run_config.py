@@ -57,6 +57,17 @@ RESUMABLE_FIELDS = (
     "train.prefetch",
     "train.debug_nan_at_step",
 )
+# Fields added after runs were saved without them, with the value such a run had: a saved
+# config that lacks one compares as this value (a run of an older build resumes, evaluates and
+# continues a sweep), and ``loop_settings`` reads a config file that lacks one as it.
+LATER_FIELDS: Mapping[str, Any] = {
+    "train.time_limit_minutes": 0.0,
+    "train.checkpoint_every_minutes": 0.0,
+    "train.loader_workers": 0,
+    "train.loader_threads": 2,
+    "train.debug_nan_at_step": -1,
+    "train.supervise": "targets",
+}
 CONFIG_FILE = "config.json"
 # The run's validation set (``validation_record``), checked when the run resumes.
 VALIDATION_FILE = "validation.json"
@@ -281,11 +292,13 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
 
 
 def config_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
-    """Flattened fields whose values differ, as ``"field: old -> new"`` (missing = <unset>)."""
+    """Flattened fields whose values differ, as ``"field: old -> new"`` (missing = <unset>;
+    a missing field of ``LATER_FIELDS`` is its value there)."""
     old_flat, new_flat = _flatten_config(old), _flatten_config(new)
     out = []
     for key in sorted(set(old_flat) | set(new_flat)):
-        a, b = old_flat.get(key, "<unset>"), new_flat.get(key, "<unset>")
+        missing = LATER_FIELDS.get(key, "<unset>")
+        a, b = old_flat.get(key, missing), new_flat.get(key, missing)
         if a != b:
             out.append(f"{key}: {a!r} -> {b!r}")
     return out
@@ -449,7 +462,7 @@ def validate_config(config: ml_collections.ConfigDict, *, num_devices: int | Non
             f"train.checkpoint_every_minutes must be >= 0 (0: off), got "
             f"{train.checkpoint_every_minutes}"
         )
-    supervise = train.get("supervise", "targets")
+    supervise = _later(config, "train.supervise")
     if supervise not in training.SUPERVISE:
         raise ValueError(f"train.supervise must be one of {training.SUPERVISE}, got {supervise!r}")
     if supervise == "agents" and data.max_targets > 0:
@@ -525,23 +538,29 @@ def loop_settings(config: ml_collections.ConfigDict) -> LoopSettings:
         log_every=int(train.log_every),
         eval_every=int(train.eval_every),
         checkpoint_every=int(train.checkpoint_every),
-        checkpoint_every_minutes=float(train.get("checkpoint_every_minutes", 0.0)),
+        checkpoint_every_minutes=float(_later(config, "train.checkpoint_every_minutes")),
         keep_checkpoints=int(train.keep_checkpoints),
-        time_limit_minutes=float(train.get("time_limit_minutes", 0.0)),
+        time_limit_minutes=float(_later(config, "train.time_limit_minutes")),
         num_eval_plot_scenes=int(train.num_eval_plot_scenes),
-        loader_workers=int(train.get("loader_workers", 0)),
-        loader_threads=int(train.get("loader_threads", 2)),
+        loader_workers=int(_later(config, "train.loader_workers")),
+        loader_threads=int(_later(config, "train.loader_threads")),
         prefetch=int(train.prefetch),
         agent_drop_rate=float(train.agent_drop_rate),
         cls_weight=float(train.cls_weight),
         miss_threshold_m=float(train.miss_threshold_m),
-        supervise=str(train.get("supervise", "targets")),
-        debug_nan_at_step=int(train.get("debug_nan_at_step", -1)),
+        supervise=str(_later(config, "train.supervise")),
+        debug_nan_at_step=int(_later(config, "train.debug_nan_at_step")),
         learning_rate=float(optim.learning_rate),
         weight_decay=float(optim.weight_decay),
         clip_norm=float(optim.clip_norm),
         auto_matmul_dtype=config.model.get("matmul_dtype") == AUTO_MATMUL_DTYPE,
     )
+
+
+def _later(config: ml_collections.ConfigDict, field: str) -> Any:
+    """A ``LATER_FIELDS`` field of ``config``, or its value there when the config lacks it."""
+    section, name = field.split(".")
+    return config[section].get(name, LATER_FIELDS[field])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 import jax
+import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
@@ -124,6 +125,23 @@ def test_resume_refuses_a_config_that_changes_the_model_or_the_data(trained):
     assert "2 field(s)" in message
     assert "model.hidden: 16 -> 32" in message and "data.max_agents: 6 -> 7" in message
     assert "train.num_steps:" not in message
+
+
+def test_a_run_saved_before_a_field_existed_resumes_with_that_fields_old_value(trained, tmp_path):
+    """A config.json without a field added since (``run_config.LATER_FIELDS``) compares as
+    that field's old value: the run resumes unless the field is given another value."""
+    workdir, _, _ = trained
+    saved = json.loads((workdir / run_config.CONFIG_FILE).read_text())
+    del saved["train"]["supervise"]
+    old = tmp_path / "old_run"
+    old.mkdir()
+    (old / run_config.CONFIG_FILE).write_text(json.dumps(saved))
+    config = tiny.get_config()
+    run_config.check_resume_config(str(old), config)
+    assert run_config.loop_settings(ml_collections.ConfigDict(saved)).supervise == "targets"
+    config.train.supervise = "agents"
+    with pytest.raises(ValueError, match="train.supervise: 'targets' -> 'agents'"):
+        run_config.check_resume_config(str(old), config)
 
 
 def test_resume_keeps_the_validation_set_and_max_targets_does_not_change_it(trained, tmp_path):
