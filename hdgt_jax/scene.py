@@ -10,6 +10,7 @@ Plain numpy, float64, variable sizes, global coordinates. Units: metres, seconds
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 import types
 from collections.abc import Mapping
@@ -610,6 +611,7 @@ def _lanes_pass(scene: Scene, id_set: set, lane_types: set, light_states: set) -
             if not np.logical_or.reduceat(moved, start).all():
                 return False
         lights = []
+        attributes: tuple[list, list] = ([], [])  # boundary stretches, neighbour spans
         for lane in lanes:
             if not isinstance(lane.stop_controlled, bool | np.bool_):
                 return False
@@ -618,13 +620,7 @@ def _lanes_pass(scene: Scene, id_set: set, lane_types: set, light_states: set) -
                     return False
             if int(lane.lane_type) not in lane_types:
                 return False
-            if (
-                lane.speed_limit
-                or lane.is_intersection is not False
-                or lane.left_boundary
-                or lane.right_boundary
-                or lane.neighbor_spans
-            ) and _lane_attribute_problem(lane) is not None:
+            if not _lane_attributes_collect(lane, attributes):
                 return False
             if lane.light is not None:
                 light = lane.light
@@ -635,9 +631,58 @@ def _lanes_pass(scene: Scene, id_set: set, lane_types: set, light_states: set) -
                 ):
                     return False
                 lights.append(light)
+        if not _stretches_pass(*attributes):
+            return False
         return not lights or bool(np.isin(np.concatenate(lights), sorted(light_states)).all())
     except Exception:  # the lane-by-lane checks report it
         return False
+
+
+# Exactly these types pass the fast check (``_is_number`` accepts their subclasses too, and
+# the lane-by-lane check then decides).
+_NUMBER_TYPES = frozenset(
+    {int, float, np.float64, np.float32, np.float16, np.int64, np.int32, np.int16, np.int8}
+    | {np.uint64, np.uint32, np.uint16, np.uint8}
+)
+
+
+def _lane_attributes_collect(lane: Lane, attributes: tuple[list, list]) -> bool:
+    """The scalar checks of ``_lane_attribute_problem`` (False: some may fail); appends the
+    lane's boundary stretches and neighbour spans to ``attributes`` for ``_stretches_pass``."""
+    speed = lane.speed_limit
+    if not (type(speed) in _NUMBER_TYPES and math.isfinite(speed) and speed >= 0):
+        return False
+    if type(lane.is_intersection) not in (bool, np.bool_):
+        return False
+    stretches, spans = attributes
+    stretches += lane.left_boundary
+    stretches += lane.right_boundary
+    if lane.neighbor_spans:
+        neighbours = set(lane.left) | set(lane.right)
+        if not neighbours.issuperset(lane.neighbor_spans):
+            return False
+        spans += lane.neighbor_spans.values()
+    return True
+
+
+def _stretches_pass(stretches: list, spans: list) -> bool:
+    """Every boundary stretch 3 numbers (start <= end, a known boundary type) and every
+    neighbour span 4 (both starts <= their ends), all finite: ``_stretch_problem`` at once."""
+    for items, size in ((stretches, 3), (spans, 4)):
+        if not items:
+            continue
+        if not all(type(x) in (tuple, list) and len(x) == size for x in items):
+            return False
+        if not all(type(v) in _NUMBER_TYPES for x in items for v in x):
+            return False
+        values = np.array(items, np.float64)
+        if not np.isfinite(values).all() or (values[:, 0] > values[:, 1]).any():
+            return False
+        if size == 4 and (values[:, 2] > values[:, 3]).any():
+            return False
+        if size == 3 and not np.isin(np.trunc(values[:, 2]), sorted(_BOUNDARY_TYPES)).all():
+            return False
+    return True
 
 
 def _signs_pass(scene: Scene, sign_types: set) -> bool:

@@ -12,12 +12,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hdgt_jax import scene as scene_lib
 from hdgt_jax.batch import collate
 from hdgt_jax.data import graph as graph_module
 from hdgt_jax.data import polylines as pl
 from hdgt_jax.data.graph import agent_radius, build_graph
 from hdgt_jax.data.graph_config import GraphConfig
-from hdgt_jax.enums import AGENT_FEATURES, EDGE_TYPES, AgentType, BoundaryType, EdgeType
+from hdgt_jax.enums import (
+    AGENT_FEATURES,
+    EDGE_TYPES,
+    AgentType,
+    BoundaryType,
+    EdgeType,
+    LaneType,
+    LightState,
+)
 from hdgt_jax.ops import geometry
 from hdgt_jax.scene import Agents, Lane, Scene
 from tests.scene_factory import random_scene, transform_scene
@@ -487,10 +496,43 @@ def test_bad_lane_attributes_name_lane_and_field():
         ({"left_boundary": ((0.0, 5.0, 99),)}, "left_boundary", "unknown boundary type id 99"),
         ({"right_boundary": ((5.0, 1.0, 2),)}, "right_boundary", "start before it ends"),
         ({"neighbor_spans": {9: (0.0, 1.0, 0.0, 1.0)}}, "neighbor_spans", "not a left or right"),
+        ({"left_boundary": ((0.0, True, 2),)}, "left_boundary", "finite numbers"),
+        ({"left_boundary": ((0.0, "5", 2),)}, "left_boundary", "finite numbers"),
+        ({"left_boundary": ((0.0, np.inf, 2),)}, "left_boundary", "finite numbers"),
+        ({"left_boundary": ((0.0, 5.0),)}, "left_boundary", "expected 3 numbers"),
+        ({"right": (5,), "neighbor_spans": {5: (0.0, 1.0, 2.0, 1.0)}}, "neighbor_spans", "start"),
+        ({"right": (5,), "neighbor_spans": {5: (0.0, 1.0, 2.0)}}, "neighbor_spans", "4 numbers"),
     ):
         lanes = (dataclasses.replace(base.lanes[0], **changes),)
+        if "right" in changes:
+            lanes += (Lane(id=5, centerline=line + [0, 3.5]),)
         with pytest.raises(ValueError, match=f"lanes\\[4\\].{field}.*{message}"):
             dataclasses.replace(base, lanes=lanes).validate()
+
+
+def test_well_formed_lane_attributes_of_any_number_type_pass_the_fast_check():
+    """Every map's lanes are first checked at once (``scene._lanes_pass``); numpy scalars
+    and lists are as good as Python numbers and tuples there and in the lane-by-lane
+    checks."""
+    line = np.array([[0.0, 0.0], [10.0, 0.0]])
+    lanes = (
+        Lane(
+            id=4,
+            centerline=line,
+            right=(5,),
+            speed_limit=np.float32(13.4),
+            is_intersection=np.bool_(True),
+            left_boundary=((np.float64(0.0), np.float32(5.0), np.int64(2)), [5.0, 10.0, 3]),
+            neighbor_spans={5: (0.0, 10, np.float32(0.0), 10.0)},
+        ),
+        Lane(id=5, centerline=line + [0, 3.5], left=(4,)),
+    )
+    scene = dataclasses.replace(_one_lane_scene([]), lanes=lanes)
+    ids = {lane.id for lane in lanes}
+    assert scene_lib._lanes_pass(
+        scene, ids, {int(v) for v in LaneType}, {int(v) for v in LightState}
+    )
+    scene.validate()
 
 
 def test_missing_observed_steps_are_interpolated_and_flagged():
