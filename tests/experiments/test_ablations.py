@@ -11,6 +11,7 @@ tens of seconds to compile on 2 cores.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -245,14 +246,18 @@ def test_the_default_budget_fits_the_whole_table_into_90_minutes():
 
 
 def test_an_equal_steps_sweep_trains_whole_schedules_and_resumes_an_unfinished_run(
-    tmp_path, capsys
+    tmp_path, capsys, subprocess_env
 ):
     """``--budget-minutes=0``: no time limit, the run trains its schedule; a run the sweep
     was interrupted in goes on from its last checkpoint instead of starting again."""
     workdir = tmp_path / "sweep"
     config = _tiny_config()
     config.train.checkpoint_every = 2
-    results = sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=0, variants=["mlp"])
+    # The smoke sweep's compilation cache: its MLP programs are these runs' too.
+    sweep = functools.partial(
+        sweep_lib.run_sweep, seeds=1, budget_minutes=0, variants=["mlp"], env=subprocess_env
+    )
+    results = sweep(str(workdir), config)
     (run,) = results["variants"][0]["runs"]
     assert run["status"] == "ok" and run["steps"] == run["total_steps"] == 4
     assert run["stop_reason"] == "schedule" and [s for s, _ in run["curve"]] == [2, 4]
@@ -265,7 +270,7 @@ def test_an_equal_steps_sweep_trains_whole_schedules_and_resumes_an_unfinished_r
         if ckpt.name != "2":
             shutil.rmtree(ckpt)
     capsys.readouterr()
-    resumed = sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=0, variants=["mlp"])
+    resumed = sweep(str(workdir), config)
     assert "unfinished run (the sweep was interrupted): resuming it" in capsys.readouterr().out
     (again,) = resumed["variants"][0]["runs"]
     assert again["status"] == "ok" and again["steps"] == 4
