@@ -38,7 +38,6 @@ from hdgt_jax.data import feeding
 from hdgt_jax.data.cache import shards as cache_shards
 from hdgt_jax.data.cache import store as cache_store
 from hdgt_jax.data.datasets import registry
-from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.leaderboard.argoverse2 import focal_mask
 from hdgt_jax.model.baselines import ConstantVelocity
 from hdgt_jax.ops import geometry
@@ -313,7 +312,7 @@ def evaluate_metrics(
     """Metrics of ``params`` over a whole split: ``{"overall": {...}, "<type>": {...}}``."""
     accumulated = None
     for batch in _device_batches(split, batch_size, mesh, desc=desc, progress=progress):
-        acc = eval_step(params, batch)
+        acc, _ = eval_step(params, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
     return finalize(accumulated)
 
@@ -335,7 +334,7 @@ def constant_velocity_metrics(
     eval_step = training.make_eval_step(ConstantVelocity(dt=float(dt)), miss_threshold_m)
     accumulated = None
     for batch in feeding.eval_batches(split, batch_size):
-        acc = eval_step({}, batch)
+        acc, _ = eval_step({}, batch)
         accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
     return finalize(accumulated)
 
@@ -419,8 +418,8 @@ def evaluate(
         restore.close()
         params, num_modes = state.params, int(config.model.num_modes)
 
+    # The metrics and the predictions of a batch from one run of the model.
     eval_step = training.make_eval_step(model, miss_threshold_m=config.train.miss_threshold_m)
-    predict = make_predict_fn(model)
     bench = benchmark_module(config.data.dataset)
     bench_kwargs = benchmark_kwargs(bench, num_modes) if bench else {}
     bench_acc = bench.zeros() if bench else None
@@ -438,9 +437,9 @@ def evaluate(
         for batch in _device_batches(
             cached, batch_size, mesh, desc=f"eval {split}", progress=progress
         ):
-            acc = eval_step(params, batch)
+            acc, pred = eval_step(params, batch)
             accumulated = acc if accumulated is None else metrics_lib.merge(accumulated, acc)
-            host, pred = next(host_batches), gather(predict(params, batch))
+            host, pred = next(host_batches), gather(pred)
             rows.append(scene_rows(host, pred, cached.scene_ids))
             target = target_rows(host, pred, cached.scene_meta) if bench or submission else {}
             if bench:

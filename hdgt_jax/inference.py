@@ -39,15 +39,21 @@ def predict_function(model: nn.Module) -> Callable[[dict, Batch], Prediction]:
 
     def predict(params, batch: Batch) -> Prediction:
         traj, logits = batching.apply_batch(model.apply, params, batch)
-        probs = jax.nn.softmax(logits, axis=-1)  # [B, A, K]
-        order = jnp.argsort(-probs, axis=-1, stable=True)
-        probs = jnp.take_along_axis(probs, order, axis=-1)
-        traj = jnp.take_along_axis(traj, order[..., None, None], axis=2)  # [B, A, K, F, 2]
-        ref = batch.agent_ref[:, :, None, None, :]
-        return Prediction(
-            trajectories=geometry.to_global(traj, ref),
-            probabilities=probs,
-            target_mask=batch.agent_is_target,
-        )
+        return prediction(batch, traj, logits)
 
     return predict
+
+
+def prediction(batch: Batch, traj: jax.Array, logits: jax.Array) -> Prediction:
+    """The ``Prediction`` of the model outputs ``traj`` [B, A, K, F, 2] (agent frames) and
+    ``logits`` [B, A, K]: modes sorted most likely first, trajectories in the scene frame."""
+    probs = jax.nn.softmax(logits, axis=-1)  # [B, A, K]
+    order = jnp.argsort(-probs, axis=-1, stable=True)
+    probs = jnp.take_along_axis(probs, order, axis=-1)
+    traj = jnp.take_along_axis(traj, order[..., None, None], axis=2)  # [B, A, K, F, 2]
+    ref = batch.agent_ref[:, :, None, None, :]
+    return Prediction(
+        trajectories=geometry.to_global(traj, ref),
+        probabilities=probs,
+        target_mask=batch.agent_is_target,
+    )

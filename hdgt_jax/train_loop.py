@@ -36,7 +36,6 @@ from hdgt_jax.batch import Batch
 from hdgt_jax.checkpoints import Checkpoints
 from hdgt_jax.data import feeding, train_input
 from hdgt_jax.data.cache import store as cache_store
-from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.logging_utils import MetricWriter, plot_curves
 from hdgt_jax.workdir_lock import WorkdirLock
 
@@ -157,8 +156,8 @@ def _train(
     )
     # The validation graphs have every target of a scene (``run_config.BOUNDED_SPLIT``).
     eval_model = run_config.eval_model(config, train_source.num_future)
+    # Validation metrics and prediction plots: one program.
     eval_step = training.make_eval_step(eval_model, miss_threshold_m=settings.miss_threshold_m)
-    predict = make_predict_fn(eval_model)
     baseline = evaluation.constant_velocity_metrics(
         val_split,
         train_source.dt,
@@ -179,7 +178,6 @@ def _train(
         sched=sched,
         train_rng=train_rng,
         eval_step=eval_step,
-        predict=predict,
         val_split=val_split,
         baseline=baseline,
         stop=stop,
@@ -204,7 +202,6 @@ class _Loop:
     sched: run_config.Schedule
     train_rng: jax.Array
     eval_step: Any
-    predict: Any
     val_split: cache_store.CachedSplit
     baseline: dict[str, float]
     stop: _StopSignals
@@ -392,7 +389,8 @@ class _Loop:
         local = self.val_split.batch(
             feeding.process_slice(indices, jax.process_index(), jax.process_count())
         )
-        pred = evaluation.gather(self.predict(params, sharding.shard_batch(local, self.mesh)))
+        _, pred = self.eval_step(params, sharding.shard_batch(local, self.mesh))
+        pred = evaluation.gather(pred)
         if not self.chief:
             return
         os.makedirs(os.path.join(self.workdir, "plots"), exist_ok=True)

@@ -22,8 +22,8 @@ import numpy as np
 import optax
 from flax import struct
 
-from hdgt_jax import host_memory, losses, metrics
-from hdgt_jax.batch import Batch, SceneGraph
+from hdgt_jax import host_memory, inference, losses, metrics
+from hdgt_jax.batch import Batch, Prediction, SceneGraph
 from hdgt_jax.enums import EdgeType
 from hdgt_jax.model import batching
 
@@ -432,16 +432,20 @@ def make_train_step(
 @functools.lru_cache(maxsize=16)
 def make_eval_step(
     model: nn.Module, miss_threshold_m: float = 2.0
-) -> Callable[[dict, Batch], metrics.Accumulators]:
-    """Builds the jitted ``eval_step(params, batch) -> metric accumulators`` (no dropping),
-    with the ``metrics.TRAJECTORY_GROUPS``.
+) -> Callable[[dict, Batch], tuple[metrics.Accumulators, Prediction]]:
+    """Builds the jitted ``eval_step(params, batch) -> (metric accumulators, prediction)``
+    (no dropping; the accumulators with the ``metrics.TRAJECTORY_GROUPS``, the prediction
+    that of ``inference.make_predict_fn``): one run of the model gives both, so an
+    evaluation that scores and writes predictions runs the model once per batch.
 
     Memoised on (model, threshold), both hashable values: the periodic evaluation of a run,
-    a later ``evaluate`` of it and every split it scores share one compiled program.
+    its prediction plots, a later ``evaluate`` of it and every split it scores share one
+    compiled program.
     """
 
-    def eval_step(params, batch: Batch) -> metrics.Accumulators:
+    def eval_step(params, batch: Batch) -> tuple[metrics.Accumulators, Prediction]:
         traj, logits = _forward(model.apply, params, batch)
-        return _accumulate(traj, logits, batch, miss_threshold_m, trajectory_groups=True)
+        acc = _accumulate(traj, logits, batch, miss_threshold_m, trajectory_groups=True)
+        return acc, inference.prediction(batch, traj, logits)
 
     return jax.jit(eval_step, compiler_options=host_memory.compile_options())

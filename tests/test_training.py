@@ -19,6 +19,7 @@ from hdgt_jax.data.graph import build_graph
 from hdgt_jax.data.graph_config import GraphConfig
 from hdgt_jax.data.simulators import synthetic
 from hdgt_jax.enums import EdgeType
+from hdgt_jax.inference import make_predict_fn
 from hdgt_jax.model.hdgt import HDGT
 from tests import graph_factory as gf
 
@@ -296,7 +297,11 @@ def test_eval_step_matches_model_and_merges():
     eval_step = training.make_eval_step(MODEL)
     params = initial_params()
     batch = scenes_batch()
-    parts = [eval_step(params, half(batch, i)) for i in range(2)]
+    outputs = [eval_step(params, half(batch, i)) for i in range(2)]
+    parts = [acc for acc, _ in outputs]
+    # The prediction of the same run of the model is inference's.
+    want = make_predict_fn(MODEL)(params, half(batch, 1))
+    chex.assert_trees_all_close(outputs[1][1], want, rtol=1e-6, atol=1e-5)
     merged = metrics.finalize(metrics.merge(*parts))
     forward = jax.jit(jax.vmap(MODEL.apply, in_axes=(None, 0)))
     traj, logits = forward({"params": params}, batch)
