@@ -37,14 +37,16 @@ def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def write_reports(workdir: str, results: Mapping[str, Any]) -> None:
-    """``results.json``, ``results.md`` and ``val_curves.png`` in ``workdir``."""
+def write_reports(workdir: str, results: Mapping[str, Any], quiet: bool = False) -> None:
+    """``results.json``, ``results.md`` and ``val_curves.png`` in ``workdir`` (``quiet``:
+    without saying so)."""
     with open(os.path.join(workdir, "results.json"), "w") as f:
         json.dump(evaluation.json_safe(results), f, indent=2, allow_nan=False)
     with open(os.path.join(workdir, "results.md"), "w") as f:
         f.write(format_markdown(results))
     plot_val_curves(results, os.path.join(workdir, "val_curves.png"))
-    print(f"wrote {workdir}/results.json, results.md and val_curves.png", flush=True)
+    if not quiet:
+        print(f"wrote {workdir}/results.json, results.md and val_curves.png", flush=True)
 
 
 def _cell(stat: Mapping[str, float] | None, digits: int = 3) -> str:

@@ -20,11 +20,11 @@ another name.
 ``cache/`` (the graphs, shared by every run on the same data), ``runs/<variant>/seed_<s>/``
 (a training workdir plus ``train.log`` and ``run.json``, its record, written last) and the
 reports ``results.json`` (every run), ``results.md`` (mean and spread per variant) and
-``val_curves.png`` (``ablation_reports``). Re-running the command skips the runs that have a
-``run.json`` of a finished run; an unfinished run (the sweep was interrupted) is started
-afresh, since a resumed run would get more than the budget; a crashed run is recorded with
-its exit status and the end of its log, shown in the reports, and retried by the next
-invocation.
+``val_curves.png`` (``ablation_reports``), rewritten after every run. Re-running the command
+skips the runs that have a ``run.json`` of a finished run; an unfinished run (the sweep was
+interrupted) is started afresh, since a resumed run would get more than the budget; a
+crashed run is recorded with its exit status and the end of its log, shown in the reports,
+and retried by the next invocation.
 
 ``--budget-minutes=0`` compares at equal steps instead: no run has a time budget, every run
 trains its config's whole schedule (``train.num_steps`` or ``train.num_epochs``, with
@@ -279,8 +279,12 @@ def run_sweep(
             if budget_s != NO_BUDGET:
                 so_far += f", at most ~{left / 60:.0f} min left"
             print(f"{tag}: {_summary(record)} ({so_far})", flush=True)
-        results = collect(workdir, chosen, seed_list, budget_s)
-        write_reports(workdir, results)
+            # The reports after every run: an interrupted sweep has the rows it finished.
+            results = collect(workdir, chosen, seed_list, budget_s)
+            write_reports(workdir, results, quiet=k < len(runs))
+        if not runs:
+            results = collect(workdir, chosen, seed_list, budget_s)
+            write_reports(workdir, results)
     return results
 
 

@@ -246,19 +246,43 @@ def test_the_default_budget_fits_the_whole_table_into_90_minutes():
 
 
 def test_an_equal_steps_sweep_trains_whole_schedules_and_resumes_an_unfinished_run(
-    tmp_path, capsys, subprocess_env
+    tmp_path, capsys, subprocess_env, monkeypatch
 ):
     """``--budget-minutes=0``: no time limit, the run trains its schedule; a run the sweep
-    was interrupted in goes on from its last checkpoint instead of starting again."""
+    was interrupted in goes on from its last checkpoint instead of starting again. The
+    reports are written after every run, so an interrupted sweep has its finished rows."""
     workdir = tmp_path / "sweep"
     config = _tiny_config()
     config.train.checkpoint_every = 2
     # The smoke sweep's compilation cache: its MLP programs are these runs' too.
     sweep = functools.partial(
-        sweep_lib.run_sweep, seeds=1, budget_minutes=0, variants=["mlp"], env=subprocess_env
+        sweep_lib.run_sweep,
+        seeds=1,
+        budget_minutes=0,
+        variants=["mlp", "constant_velocity"],
+        env=subprocess_env,
     )
+    real_run = sweep_lib._run
+
+    def interrupted_at_the_baseline(planned, *args, **kwargs):
+        if planned.variant.kind == "constant_velocity":
+            raise KeyboardInterrupt
+        return real_run(planned, *args, **kwargs)
+
+    monkeypatch.setattr(sweep_lib, "_run", interrupted_at_the_baseline)
+    with pytest.raises(KeyboardInterrupt):
+        sweep(str(workdir), config)
+    rows: dict[str, str] = {}  # variant -> its row of the first table
+    for line in (workdir / "results.md").read_text().splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0][2:], line)
+    assert "| 1 | 4 |" in rows["mlp"]  # one run of 4 steps
+    assert rows["constant_velocity"].split(" | ")[2] == "0"  # not run yet
+    monkeypatch.setattr(sweep_lib, "_run", real_run)
     results = sweep(str(workdir), config)
+    assert "mlp seed 0: done before, skipped" in capsys.readouterr().out
     (run,) = results["variants"][0]["runs"]
+    assert results["variants"][1]["runs"][0]["status"] == "ok"  # the baseline
     assert run["status"] == "ok" and run["steps"] == run["total_steps"] == 4
     assert run["stop_reason"] == "schedule" and [s for s, _ in run["curve"]] == [2, 4]
     assert "equal steps" in (workdir / "results.md").read_text()
