@@ -380,6 +380,23 @@ def _finished(
     return None
 
 
+CONSTANT_VELOCITY_FILE = os.path.join("eval", "val_baseline_constant_velocity.json")
+
+
+def _evaluation_of(run_dir: str) -> dict[str, Any] | None:
+    """The val evaluation JSON of a finished run (a trained run's, named in its outcome, or
+    the constant-velocity baseline's), or None where there is none."""
+    path = os.path.join(run_dir, CONSTANT_VELOCITY_FILE)
+    outcome = os.path.join(run_dir, OUTCOME_FILE)
+    if os.path.exists(outcome):
+        with open(outcome) as f:
+            path = os.path.join(run_dir, json.load(f).get("eval_file", ""))
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
 def _summary(record: Mapping[str, Any]) -> str:
     if record["status"] != "ok":
         return f"{record['status']}: {record.get('error', '')[:300]}"
@@ -661,5 +678,10 @@ def _records(variant_dir: str) -> list[dict[str, Any]]:
             with open(path) as f:
                 record = json.load(f)
             record.pop("config", None)  # the base config and overrides say it
+            # A finished run's metrics as this build reads its evaluation (e.g. groups added
+            # since, after a re-evaluation with ``evaluate.py``).
+            result = _evaluation_of(os.path.join(variant_dir, name))
+            if record["status"] == "ok" and result is not None:
+                record["metrics"] = metrics_of(result)
             out.append(record)
     return sorted(out, key=lambda r: r["seed"])

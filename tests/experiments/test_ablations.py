@@ -174,6 +174,26 @@ def test_a_rerun_skips_finished_runs_and_refuses_other_settings(sweep, capsys):
     )
     assert "mlp seed 0: done before, skipped" in capsys.readouterr().out
     assert (record.stat().st_mtime_ns, record.read_text()) == before
+    # A finished run's metrics are read again from its evaluation (e.g. after a re-evaluation
+    # that adds groups): the reports follow it.
+    evaluated = workdir / "runs" / "mlp" / "seed_0" / "eval" / "val_latest.json"
+    original = evaluated.read_text()
+    try:
+        evaluated.write_text(json.dumps({**json.loads(original), "minADE": 123.0}))
+        results = sweep_lib.run_sweep(
+            str(workdir), _tiny_config(), seeds=1, budget_minutes=_BUDGET_MINUTES, variants=["mlp"]
+        )
+        (run,) = results["variants"][0]["runs"]
+        assert run["metrics"]["overall"]["minADE"] == 123.0
+    finally:
+        evaluated.write_text(original)
+        sweep_lib.run_sweep(
+            str(workdir),
+            _tiny_config(),
+            seeds=1,
+            budget_minutes=_BUDGET_MINUTES,
+            variants=_VARIANTS,
+        )
     with pytest.raises(ValueError, match="budget: 0.05 min -> 0.1 min"):
         sweep_lib.run_sweep(
             str(workdir), _tiny_config(), seeds=1, budget_minutes=0.1, variants=_VARIANTS
