@@ -623,27 +623,29 @@ def to_floats(metrics: Mapping[str, Any]) -> dict[str, float]:
 def finalize(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
     """Host floats of ``metrics.finalize``, groups in ``metrics.GROUPS`` order (overall
     first); ``num_targets`` as int."""
-    result = metrics_lib.finalize(jax.device_get(accumulated))
-    out = {}
-    for group in metrics_lib.GROUPS:
-        values = {k: float(np.asarray(v)) for k, v in result[group].items()}
-        values["num_targets"] = int(values["num_targets"])
-        out[group] = values
-    return out
+    return _host_groups(accumulated, metrics_lib.GROUPS)
 
 
 def trajectory_type_metrics(accumulated: metrics_lib.Accumulators) -> dict[str, dict[str, float]]:
     """The metrics of every trajectory type with targets (``metrics.TRAJECTORY_TYPES`` order):
     type name -> the same keys as a group of ``finalize``."""
-    result = metrics_lib.finalize(jax.device_get(accumulated))
+    groups = _host_groups(accumulated, metrics_lib.TRAJECTORY_GROUPS)
+    return {
+        name: values
+        for name, values in zip(metrics_lib.TRAJECTORY_TYPES, groups.values(), strict=True)
+        if values["num_targets"]
+    }
+
+
+def _host_groups(
+    accumulated: metrics_lib.Accumulators, groups: tuple[str, ...]
+) -> dict[str, dict[str, float]]:
+    result = metrics_lib.finalize(jax.device_get({g: accumulated[g] for g in groups}))
     out = {}
-    for name, group in zip(
-        metrics_lib.TRAJECTORY_TYPES, metrics_lib.TRAJECTORY_GROUPS, strict=True
-    ):
+    for group in groups:
         values = {k: float(np.asarray(v)) for k, v in result[group].items()}
         values["num_targets"] = int(values["num_targets"])
-        if values["num_targets"]:
-            out[name] = values
+        out[group] = values
     return out
 
 
