@@ -2,8 +2,11 @@
 
   hdgt-ablations --workdir DIR [--budget-minutes M] [--seeds N]
       [--variants full,gcn,...] [--config configs/X.py] [--config.a.b=v]
+  hdgt-ablations --workdir OUT --merge DIR1,DIR2,...
 
-(also ``python -m hdgt_jax.commands.ablations``). Re-running the command resumes the sweep."""
+(also ``python -m hdgt_jax.commands.ablations``). Re-running the command resumes the sweep.
+``--merge`` trains nothing: it writes the reports of several sweeps of one base config that
+differ in their seeds (e.g. run on different machines) into ``OUT``."""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import os
 import sys
 
 from hdgt_jax import run_config
+from hdgt_jax.experiments.ablation_reports import write_merged
 from hdgt_jax.experiments.sweep import REPO, SWEEP_MINUTES, run_one, run_sweep
 from hdgt_jax.experiments.variants import VARIANTS_BY_NAME
 
@@ -32,6 +36,12 @@ def main() -> None:
         "Wall-clock per training run, start-up and compilation included (default: the "
         f"budget that fits every variant at --seeds seeds into {SWEEP_MINUTES:g} min; 0: no "
         "budget, every run trains its whole schedule and an interrupted one resumes).",
+    )
+    merge = flags.DEFINE_list(
+        "merge",
+        [],
+        "Sweep directories (same budget and base config, other seeds) whose reports are "
+        "merged into --workdir; nothing is trained.",
     )
     seeds = flags.DEFINE_integer("seeds", 2, "Runs per variant (seeds config.seed, +1, ...).")
     variants = flags.DEFINE_list(
@@ -61,6 +71,9 @@ def main() -> None:
                 sys.exit(run_one(run.value, launched_at.value, budget_s.value))
             if not workdir.value:
                 raise ValueError("--workdir is required: the directory of the sweep")
+            if merge.value:
+                write_merged(workdir.value, merge.value)
+                return
             run_sweep(
                 workdir.value,
                 config.value,

@@ -1,17 +1,20 @@
 """The reports of an ablation sweep (``hdgt_jax.commands.ablations``): from the runs'
 records, the mean and spread per variant (``summarise``), ``results.json``, the tables of
-``results.md`` (``format_markdown``) and the val curves of ``val_curves.png``."""
+``results.md`` (``format_markdown``) and the val curves of ``val_curves.png``; the reports of
+several sweeps of one base config that differ in their seeds (``merge``), e.g. seeds run on
+different machines."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from hdgt_jax import evaluation
+from hdgt_jax import evaluation, run_config
 from hdgt_jax.metrics import GROUPS, METRICS, TRAJECTORY_GROUPS, TRAJECTORY_TYPES
 
 
@@ -200,3 +203,79 @@ def plot_val_curves(results: Mapping[str, Any], path: str) -> None:
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+
+
+# Fields that may differ between the sweeps ``merge`` combines: the first seed, and the
+# graph cache that each sweep keeps in its own directory.
+MERGE_MAY_DIFFER = ("seed", "data.cache_dir")
+
+
+def merge(sweep_dirs: Sequence[str]) -> dict[str, Any]:
+    """The ``results.json`` of several sweeps as one: every variant's runs of every sweep,
+    their mean and spread recomputed. The sweeps must have the same budget and base config
+    (``sweep.json``) apart from ``MERGE_MAY_DIFFER``, and no variant may have a seed twice:
+    each is an error naming the sweeps and the fields or the run."""
+    if len(sweep_dirs) < 2:
+        raise ValueError(f"merging needs 2 or more sweep directories, got {list(sweep_dirs)}")
+    loaded = []
+    for d in sweep_dirs:
+        pair = []
+        for name in ("sweep.json", "results.json"):
+            path = os.path.join(d, name)
+            if not os.path.isfile(path):
+                raise ValueError(f"{path}: not found; {d!r} is not a sweep directory with reports")
+            with open(path) as f:
+                pair.append(json.load(f))
+        loaded.append((d, *pair))
+    first_dir, first_settings, _ = loaded[0]
+    for d, settings, _ in loaded[1:]:
+        diffs = [
+            diff
+            for diff in run_config.config_differences(first_settings["config"], settings["config"])
+            if diff.split(":", 1)[0] not in MERGE_MAY_DIFFER
+        ]
+        if first_settings["budget_s"] != settings["budget_s"]:
+            diffs.insert(0, f"budget_s: {first_settings['budget_s']} -> {settings['budget_s']}")
+        if diffs:
+            raise ValueError(
+                f"sweeps {first_dir!r} and {d!r} have other settings, their runs are not "
+                f"comparable: {'; '.join(diffs)}"
+            )
+    variants: dict[str, dict[str, Any]] = {}
+    seen: dict[tuple[str, int], str] = {}
+    for d, _, results in loaded:
+        for v in results["variants"]:
+            entry = variants.setdefault(v["variant"], {**v, "runs": []})
+            if v["status"] == "ran":
+                entry["status"] = "ran"
+            for run in v["runs"]:
+                key = (v["variant"], run["seed"])
+                if key in seen:
+                    raise ValueError(
+                        f"variant {key[0]} seed {key[1]} is in both {seen[key]!r} and {d!r}"
+                    )
+                seen[key] = d
+                entry["runs"].append(run)
+    for entry in variants.values():
+        entry["runs"].sort(key=lambda r: r["seed"])
+        entry["summary"] = summarise([r for r in entry["runs"] if r["status"] == "ok"])
+        if not entry["runs"] and entry["status"] != "unavailable":
+            entry["status"] = "not run"
+    first_results = loaded[0][2]
+    return {
+        "budget_minutes": first_results["budget_minutes"],
+        "seeds": sorted({seed for _, seed in seen}),
+        "miss_threshold_m": first_results["miss_threshold_m"],
+        "variants": list(variants.values()),
+        "merged_from": list(sweep_dirs),
+    }
+
+
+def write_merged(out_dir: str, sweep_dirs: Sequence[str]) -> dict[str, Any]:
+    """``merge`` of ``sweep_dirs`` written as the reports of ``out_dir`` (its ``sweep.json``
+    the first sweep's), which may then be merged again."""
+    results = merge(sweep_dirs)
+    os.makedirs(out_dir, exist_ok=True)
+    shutil.copyfile(os.path.join(sweep_dirs[0], "sweep.json"), os.path.join(out_dir, "sweep.json"))
+    write_reports(out_dir, results)
+    return results

@@ -21,8 +21,8 @@ import pytest
 
 from configs import default, tiny
 from hdgt_jax import evaluation
+from hdgt_jax.experiments import ablation_reports, variants
 from hdgt_jax.experiments import sweep as sweep_lib
-from hdgt_jax.experiments import variants
 from tests.conftest import run_script
 
 _BUDGET_MINUTES = 0.05  # 3 s from the process start: spent before the first step compiles
@@ -204,6 +204,74 @@ def test_a_rerun_skips_finished_runs_and_refuses_other_settings(sweep, capsys):
         sweep_lib.run_sweep(
             str(workdir), other, seeds=1, budget_minutes=_BUDGET_MINUTES, variants=_VARIANTS
         )
+
+
+def _copy_sweep(src, dst, seed: int, scale: float, **config_changes):
+    """The reports of ``src`` as a sweep of base seed ``seed`` whose runs' minADE is scaled
+    by ``scale`` (``config_changes``: "section.field" -> value in its base config)."""
+    dst.mkdir(parents=True)
+    settings = json.loads((src / "sweep.json").read_text())
+    settings["config"]["seed"] = seed
+    for key, value in config_changes.items():
+        section, field = key.split(".")
+        settings["config"][section][field] = value
+    (dst / "sweep.json").write_text(json.dumps(settings))
+    results = json.loads((src / "results.json").read_text())
+    for v in results["variants"]:
+        for run in v["runs"]:
+            run["seed"] = seed
+            run["metrics"]["overall"]["minADE"] *= scale
+    results["seeds"] = [seed]
+    (dst / "results.json").write_text(json.dumps(results))
+
+
+def test_sweeps_of_other_seeds_merge_into_one_report_and_others_are_refused(sweep, tmp_path):
+    """``--merge``: the reports of sweeps of one base config and other seeds (run on other
+    machines, say) as one, the mean and spread over all their runs; other settings or a seed
+    run twice are errors that name them."""
+    workdir, _ = sweep
+    second = tmp_path / "seed_1"
+    _copy_sweep(workdir, second, seed=1, scale=2.0, **{"data.cache_dir": "/elsewhere/cache"})
+    out = tmp_path / "merged"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "JAX_"))}
+    proc = run_script(
+        "-m", "hdgt_jax.commands.ablations", f"--workdir={out}",
+        f"--merge={workdir},{second}", env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    merged = json.loads((out / "results.json").read_text())
+    original = json.loads((workdir / "results.json").read_text())
+    assert merged["seeds"] == [0, 1]
+    by_name = {v["variant"]: v for v in merged["variants"]}
+    assert list(by_name) == [v["variant"] for v in original["variants"]]
+    assert by_name[_UNAVAILABLE]["status"] == "unavailable"
+    for name in ("mlp", "constant_velocity"):
+        seed0 = {v["variant"]: v for v in original["variants"]}[name]["runs"][0]
+        value = seed0["metrics"]["overall"]["minADE"]
+        runs = by_name[name]["runs"]
+        assert [r["seed"] for r in runs] == [0, 1]
+        stat = by_name[name]["summary"]["overall"]["minADE"]
+        assert stat["n"] == 2
+        assert stat["mean"] == pytest.approx(1.5 * value)
+        assert stat["std"] == pytest.approx(value / math.sqrt(2))  # of (v, 2v), ddof=1
+        row = next(ln for ln in (out / "results.md").read_text().splitlines()
+                   if ln.startswith(f"| {name} |"))  # fmt: skip
+        assert f"{1.5 * value:.3f} ± {value / math.sqrt(2):.3f}" in row
+    assert (out / "val_curves.png").read_bytes().startswith(b"\x89PNG")
+    assert (out / "sweep.json").read_text() == (workdir / "sweep.json").read_text()
+    # Merged reports merge again; a seed in two sweeps, other settings: errors naming them.
+    third = tmp_path / "seed_2"
+    _copy_sweep(workdir, third, seed=2, scale=3.0)
+    again = ablation_reports.merge([str(out), str(third)])
+    assert again["seeds"] == [0, 1, 2]
+    with pytest.raises(ValueError, match="variant mlp seed 0 is in both"):
+        ablation_reports.merge([str(workdir), str(out)])
+    wider = tmp_path / "wider"
+    _copy_sweep(workdir, wider, seed=1, scale=1.0, **{"model.hidden": 8})
+    with pytest.raises(ValueError, match="model.hidden: 16 -> 8"):
+        ablation_reports.merge([str(workdir), str(wider)])
+    with pytest.raises(ValueError, match="not a sweep directory"):
+        ablation_reports.merge([str(workdir), str(tmp_path)])
 
 
 def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
