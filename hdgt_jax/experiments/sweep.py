@@ -17,7 +17,9 @@ variant whose switch the config does not have yet is reported as unavailable, ne
 another name.
 
 ``DIR`` holds ``sweep.json`` (the budget and base config every run of ``DIR`` shares),
-``cache/`` (the graphs, shared by every run on the same data), ``runs/<variant>/seed_<s>/``
+``cache/`` (the graphs, shared by every run on the same data; the base config's
+``data.cache_dir`` instead where it names one, so that several sweeps of one dataset build
+its graphs once), ``runs/<variant>/seed_<s>/``
 (a training workdir plus ``train.log`` and ``run.json``, its record, written last) and the
 reports ``results.json`` (every run), ``results.md`` (mean and spread per variant) and
 ``val_curves.png`` (``ablation_reports``), rewritten after every run. Re-running the command
@@ -240,8 +242,7 @@ def run_sweep(
         raise ValueError(f"--seeds must be >= 1, got {seeds}")
     run_config.validate_config(base)
     seed_list = [int(base.seed) + i for i in range(seeds)]
-    cache_dir = os.path.join(workdir, "cache")
-    planned = plan(base, seed_list, cache_dir)
+    planned = plan(base, seed_list, run_config.cache_dir(base, workdir))
     budget_s = default_budget_s(planned, seeds) if budget_minutes is None else 60.0 * budget_minutes
     if budget_s < 0:
         raise ValueError(
@@ -636,7 +637,8 @@ def collect(
     runs_dir = os.path.join(workdir, "runs")
     recorded = set(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else set()
     # Runs of other invocations (other --variants or --seeds) are reported too.
-    planned = plan(_base_of(workdir), list(seeds), os.path.join(workdir, "cache"))
+    base = _base_of(workdir)
+    planned = plan(base, list(seeds), run_config.cache_dir(base, workdir))
     variants = []
     for p in planned:
         if p.variant.name not in names and p.run_name not in recorded:

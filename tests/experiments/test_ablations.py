@@ -307,6 +307,28 @@ def test_unfinished_and_crashed_runs_are_run_again_and_crashes_reported(
     assert run["status"] == "ok" and _finite(run["metrics"]["overall"]["minADE"])
 
 
+def test_sweeps_of_one_dataset_share_the_cache_the_base_config_names(tmp_path, capsys):
+    """``data.cache_dir`` in the base config is where the graphs go (not ``DIR/cache``): a
+    second sweep (another lever, other seeds) reads the first one's graphs."""
+    shared = tmp_path / "graphs"
+    config = _tiny_config()
+    config.data.cache_dir = str(shared)
+    outputs = []
+    for name in ("first", "second"):
+        results = sweep_lib.run_sweep(
+            str(tmp_path / name), config, seeds=1, budget_minutes=1,
+            variants=["constant_velocity"],
+        )  # fmt: skip
+        (run,) = results["variants"][0]["runs"]
+        assert run["status"] == "ok" and _finite(run["metrics"]["overall"]["minADE"])
+        assert not (tmp_path / name / "cache").exists()
+        outputs.append(capsys.readouterr().out)
+    built = sorted(p.name.split("-")[0] for p in shared.iterdir() if "-" in p.name)
+    assert built == ["train", "val"], sorted(p.name for p in shared.iterdir())
+    assert outputs[0].count(f"built cache {shared}") == 2
+    assert "built cache" not in outputs[1] and f"reused cache {shared}" in outputs[1]
+
+
 def test_the_default_budget_fits_the_whole_table_into_90_minutes():
     config = default.get_config()
     seeds = [0, 1]
