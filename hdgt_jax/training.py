@@ -214,6 +214,26 @@ def first_scene(batch: Batch) -> SceneGraph:
     return jax.tree.map(lambda x: x[0], batch)
 
 
+_INIT_TRACES: dict = {}  # (model, argument shapes) -> the jitted initialiser, traced
+
+
+def _traced_init(model: nn.Module, rng: chex.PRNGKey, scene: SceneGraph):
+    """``jax.jit(model.init)`` traced for arguments of these shapes, once per model and
+    shapes (modules compare by their fields): the trace ``abstract_train_state`` makes for
+    the state's shapes is the one the real initialisation lowers, instead of tracing the
+    model a second time (seconds of Python per run)."""
+    leaves, treedef = jax.tree.flatten(scene)
+    specs = [jax.ShapeDtypeStruct(np.shape(x), np.result_type(x)) for x in leaves]
+    key = (model, treedef, jax.ShapeDtypeStruct(rng.shape, rng.dtype), tuple(specs))
+    if key not in _INIT_TRACES:
+        if len(_INIT_TRACES) >= 4:
+            _INIT_TRACES.pop(next(iter(_INIT_TRACES)))
+        _INIT_TRACES[key] = jax.jit(model.init).trace(
+            key[2], jax.tree.unflatten(treedef, specs)
+        )
+    return _INIT_TRACES[key]
+
+
 def create_train_state(
     rng: chex.PRNGKey,
     model: nn.Module,
@@ -222,9 +242,9 @@ def create_train_state(
 ) -> TrainState:
     """Initialises the model on the first scene of ``sample_batch`` (shapes only matter)."""
     scene = first_scene(sample_batch)
-    init = jax.jit(model.init)
+    traced = _traced_init(model, rng, scene)
     if isinstance(rng, jax.core.Tracer):  # under eval_shape / jit: shapes only, nothing runs
-        variables = init(rng, scene)
+        variables = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), traced.out_info)
     else:
         # The initialiser runs once per run, and its hundreds of random draws make it the
         # most expensive program to compile after the train step: on the CPU, compile it
@@ -236,7 +256,7 @@ def create_train_state(
         options = (
             {"xla_backend_optimization_level": 0, **host_memory.compile_options()} if cpu else {}
         )
-        variables = init.lower(rng, scene).compile(compiler_options=options)(rng, scene)
+        variables = traced.lower().compile(compiler_options=options)(rng, scene)
         host_memory.release_freed_memory()
     return TrainState.create(apply_fn=model.apply, params=variables["params"], tx=tx)
 
