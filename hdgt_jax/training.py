@@ -228,9 +228,7 @@ def _traced_init(model: nn.Module, rng: chex.PRNGKey, scene: SceneGraph):
     if key not in _INIT_TRACES:
         if len(_INIT_TRACES) >= 4:
             _INIT_TRACES.pop(next(iter(_INIT_TRACES)))
-        _INIT_TRACES[key] = jax.jit(model.init).trace(
-            key[2], jax.tree.unflatten(treedef, specs)
-        )
+        _INIT_TRACES[key] = jax.jit(model.init).trace(key[2], jax.tree.unflatten(treedef, specs))
     return _INIT_TRACES[key]
 
 
