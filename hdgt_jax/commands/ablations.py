@@ -74,13 +74,22 @@ def main() -> None:
             if merge.value:
                 write_merged(workdir.value, merge.value)
                 return
-            run_sweep(
-                workdir.value,
-                config.value,
-                seeds=seeds.value,
-                budget_minutes=budget.value,
-                variants=variants.value,
-            )
+            try:
+                run_sweep(
+                    workdir.value,
+                    config.value,
+                    seeds=seeds.value,
+                    budget_minutes=budget.value,
+                    variants=variants.value,
+                )
+            except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM, SIGHUP: no traceback
+                why = f" ({e})" if str(e) else ""
+                print(
+                    f"sweep interrupted{why}: its run in progress stopped with a checkpoint; "
+                    "the same command goes on from there",
+                    file=sys.stderr,
+                )
+                sys.exit(130)
 
     common.run_absl(entry)
 

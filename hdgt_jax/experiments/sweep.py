@@ -16,7 +16,8 @@ process. The train and val graphs are built once per seed before any budget star
 variant whose switch the config does not have yet is reported as unavailable, never run under
 another name.
 
-``DIR`` holds ``sweep.json`` (the budget and base config every run of ``DIR`` shares),
+``DIR`` holds ``sweep.json`` (the budget and base config every run of ``DIR`` shares, up to
+``OUTCOME_NEUTRAL_FIELDS``),
 ``cache/`` (the graphs, shared by every run on the same data; the base config's
 ``data.cache_dir`` instead where it names one, so that several sweeps of one dataset build
 its graphs once), ``runs/<variant>/seed_<s>/``
@@ -26,7 +27,8 @@ reports ``results.json`` (every run), ``results.md`` (mean and spread per varian
 skips the runs that have a ``run.json`` of a finished run; an unfinished run (the sweep was
 interrupted) is started afresh, since a resumed run would get more than the budget; a
 crashed run is recorded with its exit status and the end of its log, shown in the reports,
-and retried by the next invocation.
+and retried by the next invocation. Ctrl-C, SIGTERM (``kill``) and SIGHUP stop the sweep and
+its run in progress together (the run checkpoints first), leaving that run unfinished.
 
 ``--budget-minutes=0`` compares at equal steps instead: no run has a time budget, every run
 trains its config's whole schedule (``train.num_steps`` or ``train.num_epochs``, with
@@ -37,6 +39,7 @@ invocations.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -48,7 +51,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import ml_collections
@@ -69,6 +72,15 @@ from hdgt_jax.workdir_lock import WorkdirLock
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SWEEP_FILE = "sweep.json"
+# Fields that change where or how fast a run works, not what it computes: a finished run
+# recorded with other values of these (its graphs in another cache, say) is still this run.
+OUTCOME_NEUTRAL_FIELDS = (
+    "data.cache_dir",
+    "data.num_workers",
+    "train.prefetch",
+    "train.log_every",
+    "train.num_eval_plot_scenes",
+)
 RUN_FILE = "run.json"  # a run's record; its presence marks the run as done (ok or crashed)
 SPEC_FILE = "spec.json"  # what the run's process trains (its config)
 OUTCOME_FILE = "outcome.json"  # what the run's process reports back
@@ -191,6 +203,15 @@ def estimate_minutes(planned: Sequence[Planned], num_seeds: int, budget_s: float
 # ----------------------------------------------------------------------------------------
 
 
+def outcome_differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """``run_config.config_differences`` outside ``OUTCOME_NEUTRAL_FIELDS``."""
+    return [
+        d
+        for d in run_config.config_differences(old, new)
+        if d.split(":", 1)[0] not in OUTCOME_NEUTRAL_FIELDS
+    ]
+
+
 def check_sweep_file(workdir: str, budget_s: float, base: ml_collections.ConfigDict) -> None:
     """Writes ``sweep.json`` on the first invocation; later ones must use the same budget and
     base config (runs of one ``DIR`` are compared with each other)."""
@@ -202,7 +223,7 @@ def check_sweep_file(workdir: str, budget_s: float, base: ml_collections.ConfigD
         return
     with open(path) as f:
         saved = json.load(f)
-    diffs = run_config.config_differences(saved["config"], settings["config"])
+    diffs = outcome_differences(saved["config"], settings["config"])
     if saved["budget_s"] != budget_s:
         diffs.insert(0, f"budget: {saved['budget_s'] / 60:g} min -> {budget_s / 60:g} min")
     if diffs:
@@ -264,7 +285,7 @@ def run_sweep(
     )
     by_name = {p.variant.name: p for p in planned}
     _announce(workdir, chosen, runs, seeds, budget_s, budget_minutes is None, env)
-    with WorkdirLock(workdir):  # one sweep per directory
+    with WorkdirLock(workdir), _interrupted_by_termination():  # one sweep per directory
         _prepare([by_name[n].configs[s] for n, s in runs], workdir)
         start = time.monotonic()
         for k, (name, seed) in enumerate(runs, start=1):
@@ -287,6 +308,28 @@ def run_sweep(
             results = collect(workdir, chosen, seed_list, budget_s)
             write_reports(workdir, results)
     return results
+
+
+@contextlib.contextmanager
+def _interrupted_by_termination() -> Iterator[None]:
+    """SIGTERM and SIGHUP interrupt the sweep as Ctrl-C does (``KeyboardInterrupt``): the run
+    in progress is stopped with a checkpoint (``_stop``) and left unfinished, to be resumed
+    by the next sweep. Without this, ``kill`` of the sweep (or a closed terminal) ends it at
+    once and leaves its run training on alone, holding the run's directory. Only in the main
+    thread (where Python runs signal handlers); the previous handlers come back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _announce(workdir, chosen, runs, seeds, budget_s, default_budget, env) -> None:
@@ -361,7 +404,7 @@ def _finished(
     if os.path.exists(record_path):
         with open(record_path) as f:
             record = json.load(f)
-        diffs = run_config.config_differences(record["config"], config.to_dict())
+        diffs = outcome_differences(record["config"], config.to_dict())
         if diffs:
             raise ValueError(
                 f"{record_path}: the run was made with another config than the sweep now "

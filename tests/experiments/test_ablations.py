@@ -16,6 +16,11 @@ import json
 import math
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
 
 import pytest
 
@@ -413,3 +418,68 @@ def test_an_equal_steps_sweep_trains_whole_schedules_and_resumes_an_unfinished_r
     assert again["metrics"]["overall"] == pytest.approx(run["metrics"]["overall"])
     with pytest.raises(ValueError, match="0 for equal steps"):
         sweep_lib.run_sweep(str(workdir), config, seeds=1, budget_minutes=-1, variants=["mlp"])
+
+
+def test_terminating_the_sweep_stops_its_run_and_leaves_it_to_resume(tmp_path, monkeypatch):
+    """``kill`` (SIGTERM) of the sweep stops the run process it waits on, as Ctrl-C does,
+    instead of ending the sweep alone and leaving the run training on, holding its directory
+    (the next sweep then found the run's lock held and recorded a crash). The run is left
+    unfinished, for the next sweep to resume, and the previous SIGTERM handler comes back."""
+    started: list[subprocess.Popen] = []
+    real_popen = subprocess.Popen
+
+    def sleeper(cmd, **kwargs):  # a run process that would train on for minutes
+        started.append(real_popen([sys.executable, "-c", "import time; time.sleep(300)"], **kwargs))
+        return started[-1]
+
+    monkeypatch.setattr(sweep_lib.subprocess, "Popen", sleeper)
+
+    def terminate_once_the_run_started():
+        deadline = time.monotonic() + 120
+        while not started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def not_the_sweep(signum, frame):
+        raise AssertionError("SIGTERM reached the handler from before the sweep")
+
+    previous = signal.signal(signal.SIGTERM, not_the_sweep)
+    try:
+        threading.Thread(target=terminate_once_the_run_started, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+            sweep_lib.run_sweep(
+                str(tmp_path / "sweep"), _tiny_config(), seeds=1, budget_minutes=0, variants=["mlp"]
+            )
+        assert signal.getsignal(signal.SIGTERM) is not_the_sweep
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    (run,) = started
+    assert run.returncode is not None  # stopped and waited for, not left running
+    run_dir = tmp_path / "sweep" / "runs" / "mlp" / "seed_0"
+    assert run_dir.is_dir() and not (run_dir / sweep_lib.RUN_FILE).exists()  # unfinished
+
+
+def test_a_moved_cache_keeps_finished_runs_and_other_settings_are_refused(tmp_path, capsys):
+    """Where the graphs are cached, how many processes build them and how often the run logs
+    change nothing a run computes: a sweep continued with them changed keeps its settings and
+    skips its finished runs. Any other field is refused, by name, for the sweep and the run."""
+    base = _tiny_config()
+    moved = _tiny_config()
+    moved.data.cache_dir = str(tmp_path / "elsewhere")
+    moved.data.num_workers = 2
+    moved.train.log_every = 1
+    other = _tiny_config()
+    other.optim.learning_rate = 3e-3
+    sweep_dir = str(tmp_path / "sweep")
+    sweep_lib.check_sweep_file(sweep_dir, 60.0, base)
+    sweep_lib.check_sweep_file(sweep_dir, 60.0, moved)
+    with pytest.raises(ValueError, match=r"optim\.learning_rate: 0\.0005 -> 0\.003"):
+        sweep_lib.check_sweep_file(sweep_dir, 60.0, other)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    record = {"status": "ok", "config": base.to_dict()}
+    (run_dir / sweep_lib.RUN_FILE).write_text(json.dumps(record))
+    assert sweep_lib._finished(str(run_dir), moved, "[1/1] full seed 0") == record
+    assert "done before, skipped" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"optim\.learning_rate.*Delete"):
+        sweep_lib._finished(str(run_dir), other, "[1/1] full seed 0")
