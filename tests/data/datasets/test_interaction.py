@@ -585,6 +585,36 @@ def test_a_node_coordinate_that_is_not_a_number_names_file_node_and_value(tmp_pa
         list(interaction.scenes_from_path(str(TEST_CSV), map_path=str(damaged)))
 
 
+def test_the_fast_coordinate_check_clears_real_maps_and_agrees_with_the_parse(tmp_path):
+    """``_bad_coordinate``'s scan of the raw bytes clears both fixture maps (else their load
+    would pay for the parse), and on every kind of file it cannot clear it leaves the verdict
+    to the parse: the same result as the parse alone, a named node or None."""
+    for osm in (TEST_OSM, AV2_OSM):
+        assert lanelet_map._all_coordinates_finite(osm.read_bytes()), osm
+    text = TEST_OSM.read_text()
+    node = re.search(r'<node id="(-?\d+)"[^>]*lat="([^"]+)" lon="([^"]+)"', text)
+    lat, lon = f'lat="{node.group(2)}"', f'lon="{node.group(3)}"'
+    variants = {
+        "nan": text.replace(lat, 'lat="nan"', 1),
+        "inf": text.replace(lon, 'lon="-inf"', 1),
+        "empty": text.replace(lon, 'lon=""', 1),
+        "entity": text.replace(lon, f'lon="&#32;{node.group(3)}"', 1),  # a valid number
+        "missing": text.replace(" " + lon, "", 1),
+        "comment": text.replace(node.group(0), "<!-- <node lat='x' lon='y'/> -->" + node.group(0)),
+        "single_quotes": text.replace(lat, f"lat='{node.group(2)}'", 1),
+        "not_xml": "not a map",
+    }
+    verdicts = {}
+    for name, content in variants.items():
+        path = tmp_path / f"{name}.osm"
+        path.write_text(content)
+        verdicts[name] = lanelet_map._bad_coordinate(str(path))
+        assert verdicts[name] == lanelet_map._bad_coordinate_parsed(str(path)), name
+    named = {k for k, v in verdicts.items() if v is not None}
+    assert named == {"nan", "inf", "empty", "missing"}, verdicts
+    assert f"node {node.group(1)}: field 'lat': 'nan' is not a number" in verdicts["nan"]
+
+
 def test_a_map_of_another_scenario_is_said_counted_and_refused_when_strict(tmp_path):
     """The challenge layout with another scenario's map under the scenario's name: the scene
     is kept with a warning and counted in the manifest; data.strict refuses it. A map
