@@ -8,7 +8,7 @@ run to
 the first N cases. Padding: see the coverage table in the README (sized from real scenes).
 
 The recipe is time-boxed for a first run on a small set (a few hundred to a few thousand cases),
-with a peak learning rate of 1e-3: it stops after ``train.time_limit_minutes`` = 15 minutes (or
+with a peak learning rate of 2e-3: it stops after ``train.time_limit_minutes`` = 15 minutes (or
 30 epochs, whichever comes first) with its learning-rate schedule decayed to 0 at that point,
 and leaves a checkpoint and a val evaluation. ``--config.train.time_limit_minutes=0`` trains the
 30 epochs whatever they take (the whole dataset); the time counts from the start of
@@ -40,8 +40,10 @@ def get_config() -> ml_collections.ConfigDict:
     config.model.num_layers = 3
     config.train.num_epochs = 30
     config.train.time_limit_minutes = 15.0
-    # Twice the paper's peak rate: measured better for a 15-minute run (experiments/RESULTS.md).
-    config.optim.learning_rate = 1e-3
+    # Four times the paper's peak rate: measured better for a short run on both exported
+    # INTERACTION-format sets, at 600 steps with two seeds (experiments/RESULTS.md, sections 2
+    # and 5; chosen on their val splits).
+    config.optim.learning_rate = 2e-3
     config.train.eval_every = 1000
     config.train.checkpoint_every = 1000
     return config
