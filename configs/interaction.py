@@ -37,7 +37,12 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.max_in_edges.sign2agent = 16
     config.data.max_in_edges.agent2lane = 6
     config.data.max_in_edges.agent2sign = 6
-    config.model.num_layers = 3
+    # Two layers, not the default three: at the recipe's 15 minutes a 2-layer step is cheap
+    # enough for 1.5-1.8x the steps, and 2 layers beat 3 on both exported INTERACTION-format
+    # sets in both seeds (val minADE 0.237 vs 0.280 m and 0.324 vs 0.361 m; experiments/
+    # RESULTS.md section 9, chosen on their val splits). At equal steps 3 layers learn more per
+    # step (README "The model"); a much longer run may want them back.
+    config.model.num_layers = 2
     config.train.num_epochs = 30
     config.train.time_limit_minutes = 15.0
     # Four times the paper's peak rate: measured better for a short run on both exported
